@@ -1,0 +1,73 @@
+"""Levant second-order sliding-mode (robust exact) differentiator, eq. 19.
+
+    e = ζ1 − α,   ν = −λ1 |e|^½ sign(e) + ζ2,   ζ̇1 = ν,   ζ̇2 = −λ2 sign(e)
+
+ζ1 → α and ζ2 → α̇ in finite time when |α̈| ≤ C, λ2 > C and λ1² ≥ 4C(λ2 + C)/(λ2 − C).
+Integrated with explicit Euler sub-steps holding α fixed over the control period.
+"""
+
+from __future__ import annotations
+
+import math
+
+
+def gain_condition_ok(lambda1: float, lambda2: float, C: float) -> bool:
+    """Levant's sufficient gain condition for |α̈| ≤ C (eq. 19)."""
+    return lambda2 > C and lambda1 * lambda1 >= 4.0 * C * (lambda2 + C) / (lambda2 - C) * (1.0 - 1e-12)
+
+
+def min_lambda1(lambda2: float, C: float) -> float:
+    """Smallest λ1 meeting the gain condition for a given λ2 > C."""
+    assert lambda2 > C
+    return math.sqrt(4.0 * C * (lambda2 + C) / (lambda2 - C))
+
+
+class LevantDifferentiator:
+    """One differentiator per axis on plain floats (the hot path allocates nothing of its own).
+
+    Parameters
+    ----------
+    lambda1, lambda2 : float
+        Gains of eq. 19.
+    substeps : int
+        Euler sub-steps per call of :meth:`update`.
+    n : int
+        Number of channels (3 for x, y, θ).
+    """
+
+    __slots__ = ("lambda1", "lambda2", "substeps", "n", "zeta1", "zeta2")
+
+    def __init__(self, lambda1: float, lambda2: float, substeps: int = 10, n: int = 3) -> None:
+        self.lambda1, self.lambda2, self.substeps, self.n = float(lambda1), float(lambda2), int(substeps), n
+        self.zeta1 = [0.0] * n
+        self.zeta2 = [0.0] * n
+
+    def reset(self, alpha0: list[float] | tuple[float, ...]) -> None:
+        """ζ1(0) = α(0), ζ2(0) = 0 (CONTROL.md §5)."""
+        for i in range(self.n):
+            self.zeta1[i] = float(alpha0[i])
+            self.zeta2[i] = 0.0
+
+    def update(self, alpha: list[float] | tuple[float, ...], Ts: float) -> None:
+        """Advance ζ over one control period Ts with α held fixed (eq. 19, explicit Euler)."""
+        l1, l2, m = self.lambda1, self.lambda2, self.substeps
+        h = Ts / m
+        hl1, hl2 = h * l1, h * l2
+        sqrt = math.sqrt
+        z1s, z2s = self.zeta1, self.zeta2
+        for i in range(self.n):
+            z1 = z1s[i]
+            z2 = z2s[i]
+            a = alpha[i]
+            for _ in range(m):
+                e = z1 - a  # eq. 19
+                if e > 0.0:
+                    z1 += h * z2 - hl1 * sqrt(e)  # ζ̇1 = ν = −λ1 |e|^½ sign(e) + ζ2
+                    z2 -= hl2  # ζ̇2 = −λ2 sign(e)
+                elif e < 0.0:
+                    z1 += h * z2 + hl1 * sqrt(-e)
+                    z2 += hl2
+                else:
+                    z1 += h * z2
+            z1s[i] = z1
+            z2s[i] = z2

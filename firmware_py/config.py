@@ -1,0 +1,362 @@
+"""The configuration of omni-dsc: every parameter declared once, with unit, bounds and description.
+
+Load with :func:`load_config` (a YAML file) or :func:`parse_config` (a mapping). Both raise
+:class:`~firmware_py.schema.ConfigError` listing every problem with its key path; the CLI prints them and
+exits 2. The sections follow CONTROL.md: ``robot`` holds the controller's *nominal* parameters (no friction:
+the network learns it), ``plant`` the *true* robot used by the simulator and the HIL plant, which the
+controller never sees.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field, fields, is_dataclass
+from pathlib import Path
+from typing import Any
+
+import yaml
+
+from firmware_py.model import RobotParams
+from firmware_py.schema import ConfigError, Vec3, param, parse_section, section
+
+__all__ = ["Config", "ConfigError", "load_config", "parse_config", "feasibility_problems"]
+
+
+@dataclass(frozen=True)
+class RobotConfig:
+    """Nominal robot parameters the controller uses (CONTROL.md §1). Friction is not here: the NN learns it."""
+
+    m: float = param(10.0, "body mass", "kg", gt=0)
+    Iv: float = param(20.0, "body moment of inertia about z", "kg·m²", gt=0)
+    Iw: float = param(0.10, "wheel + rotor inertia", "kg·m²", gt=0)
+    r: float = param(0.10, "wheel radius", "m", gt=0)
+    L: float = param(0.50, "centre-to-wheel distance", "m", gt=0)
+    k: float = param(1.0, "wheel torque gain", "", gt=0)
+
+    def params(self) -> RobotParams:
+        """Nominal RobotParams (c = 0: the controller does not use friction)."""
+        return RobotParams(m=self.m, Iv=self.Iv, Iw=self.Iw, r=self.r, L=self.L, c=0.0, k=self.k)
+
+
+@dataclass(frozen=True)
+class DisturbanceConfig:
+    """Input disturbance torque per wheel, τ_d,i(t) = amplitude_i sin(frequency_i t + phase_i) (eq. 3)."""
+
+    amplitude: Vec3 = param((0.01, 0.02, 0.5), "disturbance amplitude per wheel", "N·m", ge=0)
+    frequency: Vec3 = param((0.1, 0.2, 0.03), "disturbance angular frequency per wheel", "rad/s", ge=0)
+    phase: Vec3 = param((0.0, 0.0, 0.0), "disturbance phase per wheel", "rad")
+
+
+@dataclass(frozen=True)
+class PlantConfig:
+    """The true robot (simulator / HIL plant): parameters the controller does not know."""
+
+    m: float = param(10.0, "true body mass", "kg", gt=0)
+    Iv: float = param(20.0, "true body moment of inertia", "kg·m²", gt=0)
+    Iw: float = param(0.10, "true wheel + rotor inertia", "kg·m²", gt=0)
+    r: float = param(0.10, "true wheel radius", "m", gt=0)
+    L: float = param(0.50, "true centre-to-wheel distance", "m", gt=0)
+    c: float = param(0.01, "true viscous wheel friction (unknown to the controller)", "N·m·s", ge=0)
+    k: float = param(1.0, "true wheel torque gain", "", gt=0)
+    disturbance: DisturbanceConfig = section(DisturbanceConfig)
+    substeps: int = param(1, "RK4 steps of the plant per control period (zero-order hold)", "", ge=1, le=1000)
+
+    def params(self) -> RobotParams:
+        return RobotParams(m=self.m, Iv=self.Iv, Iw=self.Iw, r=self.r, L=self.L, c=self.c, k=self.k)
+
+
+@dataclass(frozen=True)
+class InitialConfig:
+    """Initial state of the robot."""
+
+    x1: Vec3 = param((0.3, 0.45, -0.4), "initial pose q(0) = [x, y, θ]", "m, m, rad")
+    x2: Vec3 = param((0.15, 0.15, 0.10), "initial velocity q̇(0) = [vx, vy, ω]", "m/s, m/s, rad/s")
+
+
+@dataclass(frozen=True)
+class SinusoidConfig:
+    """x1d,i(t) = offset_i + amplitude_i sin(frequency_i t + phase_i)."""
+
+    amplitude: Vec3 = param((1.0, 1.5, 0.5), "amplitude per axis", "m, m, rad", ge=0)
+    frequency: Vec3 = param((0.2, 0.1, 0.1), "angular frequency per axis", "rad/s", ge=0)
+    phase: Vec3 = param((0.0, 0.0, 0.0), "phase per axis", "rad")
+    offset: Vec3 = param((0.0, 0.0, 0.0), "offset per axis", "m, m, rad")
+
+
+@dataclass(frozen=True)
+class CircleConfig:
+    """x = cx + R cos(ω t + φ), y = cy + R sin(ω t + φ); θ = θ_a sin(ω_θ t)."""
+
+    radius: float = param(0.8, "circle radius R", "m", gt=0)
+    omega: float = param(0.15, "angular rate ω along the circle", "rad/s")
+    phase: float = param(0.0, "start phase φ", "rad")
+    center: tuple[float, ...] = param((0.0, 0.0), "circle centre [cx, cy]", "m")
+    heading_amplitude: float = param(0.3, "heading oscillation amplitude θ_a", "rad", ge=0)
+    heading_frequency: float = param(0.1, "heading oscillation frequency ω_θ", "rad/s", ge=0)
+
+    def __post_init__(self) -> None:
+        if len(self.center) != 2:
+            raise ValueError(f"reference.circle.center: expected a list of 2 numbers, got {len(self.center)}")
+
+
+@dataclass(frozen=True)
+class LemniscateConfig:
+    """Lemniscate of Gerono: x = cx + a sin(ω t), y = cy + (a/2) sin(2 ω t); θ = θ_a sin(ω_θ t)."""
+
+    size: float = param(1.0, "half-width a of the figure eight", "m", gt=0)
+    omega: float = param(0.1, "angular rate ω", "rad/s")
+    center: tuple[float, ...] = param((0.0, 0.0), "centre [cx, cy]", "m")
+    heading_amplitude: float = param(0.3, "heading oscillation amplitude θ_a", "rad", ge=0)
+    heading_frequency: float = param(0.1, "heading oscillation frequency ω_θ", "rad/s", ge=0)
+
+    def __post_init__(self) -> None:
+        if len(self.center) != 2:
+            raise ValueError(f"reference.lemniscate.center: expected a list of 2 numbers, got {len(self.center)}")
+
+
+@dataclass(frozen=True)
+class ReferenceConfig:
+    """Desired trajectory x1d(t); `kind` names which of the sub-sections is used."""
+
+    kind: str = param("sinusoid", "trajectory type", choices=("sinusoid", "circle", "lemniscate"))
+    sinusoid: SinusoidConfig = section(SinusoidConfig)
+    circle: CircleConfig = section(CircleConfig)
+    lemniscate: LemniscateConfig = section(LemniscateConfig)
+
+
+@dataclass(frozen=True)
+class ConstraintsConfig:
+    """State constraints |x1| < kc1, |x2| < kc2 and input saturation −tau_min ≤ τ ≤ tau_max (eq. 7–8)."""
+
+    kc1: Vec3 = param((1.5, 2.0, 1.0), "bound on |x|, |y|, |θ|", "m, m, rad", gt=0)
+    kc2: Vec3 = param((0.3, 0.25, 0.15), "bound on |vx|, |vy|, |ω|", "m/s, m/s, rad/s", gt=0)
+    tau_max: Vec3 = param((1.0, 1.0, 1.0), "upper wheel torque limit", "N·m", gt=0)
+    tau_min: Vec3 = param((1.0, 1.0, 1.0), "magnitude of the lower wheel torque limit (τ ≥ −tau_min)", "N·m", gt=0)
+
+
+@dataclass(frozen=True)
+class DifferentiatorConfig:
+    """Levant second-order sliding-mode differentiator (eq. 19)."""
+
+    lambda1: float = param(2.0, "gain λ1 of the |e|^½ term", "", gt=0)
+    lambda2: float = param(1.5, "gain λ2 of the sign term", "", gt=0)
+    alpha_ddot_bound: float = param(0.5, "C: assumed bound on |α̈| for the gain condition", "1/s² units", gt=0)
+    substeps: int = param(10, "explicit Euler sub-steps per control period", "", ge=1, le=1000)
+
+
+@dataclass(frozen=True)
+class NetworkConfig:
+    """RBF network F̂ = Ŵᵀ S(x2) and its σ-modified adaptive law (eq. 16–18, 29)."""
+
+    n_centres: int = param(10, "number of Gaussian nodes N", "", ge=1, le=1000)
+    eta: float = param(4.0, "width η of the Gaussians", "", gt=0)
+    centre_min: float = param(-1.0, "first centre c_1 (μ_j = c_j [1, 1, 1])", "")
+    centre_max: float = param(1.0, "last centre c_N", "")
+    Gamma: float = param(1.0, "adaptation gain Γ", "", gt=0)
+    sigma: float = param(0.2, "σ-modification leakage σ", "", ge=0)
+
+
+@dataclass(frozen=True)
+class RobustConfig:
+    """Adaptive robust term ρ̂ tanh(s/ε) (eq. 26, 29)."""
+
+    gamma_rho: float = param(1.0, "adaptation gain γ_ρ", "", ge=0)
+    sigma_rho: float = param(0.2, "σ-modification leakage σ_ρ", "", ge=0)
+    rho0: float = param(0.0, "initial ρ̂", "", ge=0)
+
+
+@dataclass(frozen=True)
+class DSCConfig:
+    """Gains of the dynamic-surface controllers: blf-dsc (eq. 26) and quadratic-dsc (eq. 47) share them."""
+
+    k1: Vec3 = param((0.1, 0.1, 0.1), "step-1 gain K1 (α = ẋ1d − K1 z1)", "1/s", gt=0)
+    k2: Vec3 = param((0.5, 0.5, 0.5), "step-2 gain k2", "1/s", gt=0)
+    k3: Vec3 = param((0.5, 0.5, 0.5), "anti-windup gain k3 on λ", "", ge=0)
+    K_lambda: float = param(1.0, "decay K_λ of the auxiliary system (must be > ½ + k3²)", "1/s", gt=0)
+    half_s_gain: float = param(0.5, "coefficient of the −½ s term of eq. 26", "", ge=0)
+    eps: float = param(0.05, "width ε of tanh(s/ε) in the robust term", "", gt=0)
+    kb1: Vec3 = param((0.5, 0.5, 0.5), "barrier on |z1| (≤ kc1 − A0)", "m, m, rad", gt=0)
+    kb2: Vec3 = param((0.1, 0.1, 0.1), "barrier on |z2|", "m/s, m/s, rad/s", gt=0)
+    differentiator: DifferentiatorConfig = section(DifferentiatorConfig)
+    network: NetworkConfig = section(NetworkConfig)
+    robust: RobustConfig = section(RobustConfig)
+
+
+@dataclass(frozen=True)
+class PDConfig:
+    """PD comparison controller (after Watanabe 1998): τ = G⁻¹ [Kp (x1d − x1) + Kd (ẋ1d − x2)]."""
+
+    Kp: Vec3 = param((20.0, 20.0, 20.0), "proportional gain", "1/s²", ge=0)
+    Kd: Vec3 = param((6.0, 6.0, 6.0), "derivative gain", "1/s", ge=0)
+
+
+@dataclass(frozen=True)
+class SimConfig:
+    """Numerical simulation and control period."""
+
+    horizon: float = param(50.0, "run length", "s", gt=0, le=86400)
+    Ts: float = param(0.001, "control period (zero-order hold)", "s", gt=0, le=1.0)
+    trace_every: int = param(10, "write every n-th step to trace.csv (metrics use every step)", "", ge=1)
+
+
+@dataclass(frozen=True)
+class Config:
+    """Root of the configuration file."""
+
+    robot: RobotConfig = section(RobotConfig)
+    plant: PlantConfig = section(PlantConfig)
+    initial: InitialConfig = section(InitialConfig)
+    reference: ReferenceConfig = section(ReferenceConfig)
+    constraints: ConstraintsConfig = section(ConstraintsConfig)
+    dsc: DSCConfig = section(DSCConfig)
+    pd: PDConfig = section(PDConfig)
+    sim: SimConfig = section(SimConfig)
+    source: str = field(default="<defaults>", metadata={"doc": "where the config came from (not a YAML key)"})
+
+
+def _feasibility(cfg: Config) -> list[str]:
+    """Cross-field conditions of CONTROL.md §2–3; each problem names the keys involved."""
+    from firmware_py.blocks.differentiator import gain_condition_ok, min_lambda1
+    from firmware_py.reference import make_reference
+
+    problems: list[str] = []
+    ref = make_reference(cfg.reference)
+    A0, A1 = ref.bounds()
+    c, d = cfg.constraints, cfg.dsc
+    for i, ax in enumerate(("x", "y", "theta")):
+        if c.kc1[i] <= A0[i]:
+            problems.append(
+                f"constraints.kc1[{i}]: {c.kc1[i]:g} must exceed the reference bound A0[{i}] = {A0[i]:g} ({ax})"
+            )
+        if c.kc2[i] <= A1[i]:
+            problems.append(
+                f"constraints.kc2[{i}]: {c.kc2[i]:g} must exceed the reference rate bound A1[{i}] = {A1[i]:g}"
+            )
+        if d.kb1[i] > c.kc1[i] - A0[i] + 1e-12:
+            problems.append(
+                f"dsc.kb1[{i}]: {d.kb1[i]:g} must be ≤ kc1 − A0 = {c.kc1[i] - A0[i]:g} "
+                "so that |z1| < kb1 keeps |x1| < kc1"
+            )
+        k3 = d.k3[i]
+        if d.K_lambda <= 0.5 + k3 * k3:
+            problems.append(
+                f"dsc.K_lambda: {d.K_lambda:g} must be > ½ + k3² = {0.5 + k3 * k3:g} (dsc.k3[{i}] = {k3:g})"
+            )
+    diff = d.differentiator
+    if not gain_condition_ok(diff.lambda1, diff.lambda2, diff.alpha_ddot_bound):
+        if diff.lambda2 <= diff.alpha_ddot_bound:
+            problems.append(
+                f"dsc.differentiator.lambda2: {diff.lambda2:g} must exceed alpha_ddot_bound C = "
+                f"{diff.alpha_ddot_bound:g}"
+            )
+        else:
+            problems.append(
+                f"dsc.differentiator.lambda1: {diff.lambda1:g} is below the gain condition "
+                f"λ1² ≥ 4C(λ2 + C)/(λ2 − C): need λ1 ≥ {min_lambda1(diff.lambda2, diff.alpha_ddot_bound):.4g}"
+            )
+    if d.network.centre_max < d.network.centre_min:
+        problems.append("dsc.network.centre_max: must be ≥ centre_min")
+    # initial errors inside the barriers (eq. 26 needs |z1(0)| < kb1, |z2(0)| < kb2)
+    xd, vd = ref.evaluate(0.0)
+    for i in range(3):
+        z1 = cfg.initial.x1[i] - xd[i]
+        alpha = vd[i] - d.k1[i] * z1  # eq. 11
+        z2 = cfg.initial.x2[i] - alpha
+        if abs(z1) >= d.kb1[i]:
+            problems.append(f"initial.x1[{i}]: |z1(0)| = {abs(z1):.4g} must be < dsc.kb1[{i}] = {d.kb1[i]:g}")
+        if abs(z2) >= d.kb2[i]:
+            problems.append(f"initial.x2[{i}]: |z2(0)| = {abs(z2):.4g} must be < dsc.kb2[{i}] = {d.kb2[i]:g}")
+        if abs(cfg.initial.x1[i]) >= c.kc1[i]:
+            problems.append(f"initial.x1[{i}]: {cfg.initial.x1[i]:g} is outside the bound kc1 = {c.kc1[i]:g}")
+        if abs(cfg.initial.x2[i]) >= c.kc2[i]:
+            problems.append(f"initial.x2[{i}]: {cfg.initial.x2[i]:g} is outside the bound kc2 = {c.kc2[i]:g}")
+    if cfg.sim.Ts * 10 > cfg.sim.horizon:
+        problems.append(f"sim.horizon: {cfg.sim.horizon:g} s is shorter than 10 control periods")
+    return problems
+
+
+def warnings_for(cfg: Config) -> list[str]:
+    """Conditions that are allowed but worth telling the user (e.g. kb2 above the conservative bound)."""
+    from firmware_py.reference import make_reference
+
+    A0, A1 = make_reference(cfg.reference).bounds()
+    out = []
+    c, d = cfg.constraints, cfg.dsc
+    for i in range(3):
+        kb2_safe = c.kc2[i] - (A1[i] + d.k1[i] * d.kb1[i])
+        if d.kb2[i] > kb2_safe + 1e-12:
+            out.append(
+                f"dsc.kb2[{i}] = {d.kb2[i]:g} exceeds the conservative bound kc2 − (A1 + k1 kb1) = {kb2_safe:.4g} "
+                "(allowed, CONTROL.md §2 / Remark 3: |x2| < kc2 is then not guaranteed by the barrier alone; "
+                "the safety supervisor still enforces it)"
+            )
+    return out
+
+
+def feasibility_problems(cfg: Config) -> list[str]:
+    """Public name of the CONTROL.md §3 checks."""
+    return _feasibility(cfg)
+
+
+def parse_config(data: Any, source: str = "<mapping>") -> Config:
+    """Validate a mapping (parsed YAML) and return the typed Config, or raise ConfigError."""
+    problems: list[str] = []
+    cfg = parse_section(Config, data, "", problems)
+    if problems or cfg is None:
+        raise ConfigError(problems or ["the top level: invalid configuration"])
+    cfg = _replace_source(cfg, source)
+    problems = _feasibility(cfg)
+    if problems:
+        raise ConfigError(problems)
+    return cfg
+
+
+def _replace_source(cfg: Config, source: str) -> Config:
+    from dataclasses import replace
+
+    return replace(cfg, source=source)
+
+
+def load_config(path: str | Path | None = None) -> Config:
+    """Load and validate a YAML config file (``None``: the embedded paper scenario)."""
+    if path is None:
+        path = default_config_path()
+    path = Path(path)
+    try:
+        text = path.read_text(encoding="utf-8")
+    except OSError as e:
+        raise ConfigError([f"{path}: cannot read the config file ({e.strerror})"]) from None
+    try:
+        data = yaml.safe_load(text)
+    except yaml.YAMLError as e:
+        mark = getattr(e, "problem_mark", None)
+        where = f" at line {mark.line + 1}, column {mark.column + 1}" if mark is not None else ""
+        problem = getattr(e, "problem", None) or str(e).splitlines()[0]
+        raise ConfigError([f"{path}: malformed YAML{where}: {problem}"]) from None
+    if data is None:
+        data = {}
+    if not isinstance(data, dict):
+        raise ConfigError([f"{path}: the top level must be a mapping of sections, got {type(data).__name__}"])
+    if "source" in data:
+        raise ConfigError(["source: unknown key (reserved)"])
+    return parse_config(data, source=str(path))
+
+
+def default_config_path() -> Path:
+    """The embedded default: the paper scenario (config/paper.yaml beside the package, or packaged)."""
+    here = Path(__file__).resolve().parent
+    for cand in (here.parent / "config" / "paper.yaml", here / "data" / "paper.yaml"):
+        if cand.is_file():
+            return cand
+    raise ConfigError(["config/paper.yaml not found: pass --config FILE"])
+
+
+def to_dict(obj: Any) -> Any:
+    """A config (or section) as plain YAML-able data."""
+    if is_dataclass(obj):
+        return {f.name: to_dict(getattr(obj, f.name)) for f in fields(obj) if f.name != "source"}
+    if isinstance(obj, tuple):
+        return [to_dict(v) for v in obj]
+    if isinstance(obj, float) and math.isfinite(obj):
+        return obj
+    return obj

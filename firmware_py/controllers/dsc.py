@@ -1,0 +1,176 @@
+"""Dynamic surface controllers: BLF neural adaptive DSC (eq. 26) and its quadratic comparison (eq. 47).
+
+Both follow the paper's derivation order in :meth:`DSCController.step`: step 1 (z1, α, eq. 11) → the
+differentiator (eq. 19) → step 2 (z2, s, Ψ) → network (eq. 16–18) → law (eq. 26 / eq. 47) → saturation
+(eq. 7–8) → adaptation (eq. 29) → auxiliary system (eq. 23). They differ only where the paper says they do:
+the quadratic one uses s → z2, Ψ → z1, has no −½ s and no k3 λ terms and is unsaturated.
+"""
+
+from __future__ import annotations
+
+import math
+from typing import ClassVar
+
+import numpy as np
+
+from firmware_py.blocks.antiwindup import AuxiliarySystem
+from firmware_py.blocks.differentiator import LevantDifferentiator
+from firmware_py.blocks.rbf import RBFNetwork, diagonal_centres
+from firmware_py.blocks.saturation import Saturation
+from firmware_py.config import Config
+from firmware_py.controllers.base import SIGNALS, Controller
+
+_O = {k: v[0] for k, v in SIGNALS.items()}
+
+
+class DSCController(Controller):
+    """Shared machinery of eq. 26 and eq. 47; see the subclasses."""
+
+    #: barrier Lyapunov functions (s, Ψ of CONTROL.md §3) or quadratic (s → z2, Ψ → z1)
+    barrier: ClassVar[bool] = True
+
+    def __init__(self, cfg: Config) -> None:
+        super().__init__(cfg)
+        d = cfg.dsc
+        self.k1, self.k2 = d.k1, d.k2
+        self.k3 = d.k3 if self.barrier else (0.0, 0.0, 0.0)
+        self.half_s = d.half_s_gain if self.barrier else 0.0
+        self.eps = d.eps
+        self.kb1sq = tuple(k * k for k in d.kb1)
+        self.kb2sq = tuple(k * k for k in d.kb2)
+        self.Gamma, self.sigma = d.network.Gamma, d.network.sigma
+        self.gamma_rho, self.sigma_rho, self.rho0 = d.robust.gamma_rho, d.robust.sigma_rho, d.robust.rho0
+        self.diff = LevantDifferentiator(d.differentiator.lambda1, d.differentiator.lambda2,
+                                         d.differentiator.substeps)
+        self.net = RBFNetwork(
+            diagonal_centres(d.network.n_centres, d.network.centre_min, d.network.centre_max), d.network.eta
+        )
+        self.sat = Saturation(cfg.constraints.tau_min, cfg.constraints.tau_max)
+        self.aux = AuxiliarySystem(d.K_lambda, self.model)
+        # per-step scratch on plain floats (lists are allocated once here)
+        self._z1 = [0.0] * 3
+        self._z2 = [0.0] * 3
+        self._alpha = [0.0] * 3
+        self._s = [0.0] * 3
+        self._psi = [0.0] * 3
+        self._u = [0.0] * 3
+        o = _O["s"]
+        self._s_arr = self.signals[o : o + 3]  # s as an array view for the vectorised adaptive law
+        self.rho = self.rho0
+        self._first = True
+
+    def reset(self) -> None:
+        super().reset()
+        self.net.reset()
+        self.aux.reset()
+        self.diff.reset((0.0, 0.0, 0.0))
+        self.rho = self.rho0
+        self._first = True
+
+    def step(self, t: float, x1: np.ndarray, x2: np.ndarray) -> np.ndarray:
+        if self.breach:
+            return self.tau
+        xd, vd = self.ref.evaluate(t)
+        q = x1.tolist()
+        qd = x2.tolist()
+        k1, kb1sq, kb2sq = self.k1, self.kb1sq, self.kb2sq
+        z1, z2, alpha, s, psi = self._z1, self._z2, self._alpha, self._s, self._psi
+        barrier = self.barrier
+        for i in range(3):
+            # Step 1
+            e1 = q[i] - xd[i]  # z1 = x1 − x1d
+            a = vd[i] - k1[i] * e1  # eq. 11: α = ẋ1d − K1 z1
+            # Step 2
+            e2 = qd[i] - a  # z2 = x2 − α
+            z1[i], alpha[i], z2[i] = e1, a, e2
+            if barrier:
+                d1 = kb1sq[i] - e1 * e1
+                d2 = kb2sq[i] - e2 * e2
+                if not (d1 > 0.0 and d2 > 0.0):  # |z| ≥ kb (or NaN): constraint breach
+                    self._log(xd, vd)
+                    return self._safe(f"barrier reached on axis {i}: |z1| = {abs(e1):.4g}, |z2| = {abs(e2):.4g}")
+                s[i] = e2 / d2  # s_i = z2 / (kb2² − z2²)
+                psi[i] = d2 * e1 / d1  # Ψ_i = (kb2² − z2²) z1 / (kb1² − z1²)
+            else:
+                s[i] = e2  # eq. 47: s → z2
+                psi[i] = e1  # eq. 47: Ψ → z1
+        if self._first:
+            self.diff.reset(alpha)  # ζ1(0) = α(0), ζ2(0) = 0
+            self._first = False
+        zeta2 = self.diff.zeta2  # ζ2 ≈ α̇ (eq. 19)
+        # RBF network (eq. 16–18), Z = x2
+        self.net.basis(x2)
+        Fh = self.net.output().tolist()
+        # Control law
+        rho, eps, k2, k3, hs = self.rho, self.eps, self.k2, self.k3, self.half_s
+        lam = self.aux.lam
+        u = self._u
+        tanh = math.tanh
+        st = 0.0
+        for i in range(3):
+            si = s[i]
+            th = tanh(si / eps)
+            st += si * th
+            # eq. 26: u = ζ2 − k2 z2 − ½ s − Ψ − Ŵᵀ S − ρ̂ tanh(s/ε) + k3 λ   (eq. 47: hs = k3 = 0, s = z2)
+            u[i] = zeta2[i] - k2[i] * z2[i] - hs * si - psi[i] - Fh[i] - rho * th + k3[i] * lam[i]
+        theta = q[2]
+        v0, v1, v2 = self.model.g_inv_apply(theta, u[0], u[1], u[2])  # v = G⁻¹(θ) u
+        if not (v0 - v0 == 0.0 and v1 - v1 == 0.0 and v2 - v2 == 0.0):  # NaN or ±Inf
+            self._log(xd, vd)
+            return self._safe("non-finite torque demand")
+        sig, tau = self.signals, self.tau
+        if self.saturating:
+            clip = self.sat.clip
+            t0, t1, t2 = clip(0, v0), clip(1, v1), clip(2, v2)  # eq. 7–8: τ = sat(v)
+        else:
+            t0, t1, t2 = v0, v1, v2
+        tau[0], tau[1], tau[2] = t0, t1, t2
+        o = _O["v"]
+        sig[o], sig[o + 1], sig[o + 2] = v0, v1, v2
+        # Adaptive laws (eq. 29), explicit Euler
+        self._s_arr[0], self._s_arr[1], self._s_arr[2] = s[0], s[1], s[2]
+        Ts = self.Ts
+        self.net.adapt(self._s_arr, self.Gamma, self.sigma, Ts)  # dŴ_i/dt = Γ (S s_i − σ Ŵ_i)
+        self.rho = rho + Ts * self.gamma_rho * (st - self.sigma_rho * rho)  # dρ̂/dt = γ_ρ (Σ s tanh(s/ε) − σ_ρ ρ̂)
+        # Auxiliary system (eq. 23), Δτ = τ − v
+        if self.saturating:
+            self.aux.update(theta, t0 - v0, t1 - v1, t2 - v2, Ts)
+        # Dynamic surface: advance the differentiator with this period's α (eq. 19)
+        self.diff.update(alpha, Ts)
+        self._log(xd, vd)
+        return tau
+
+    def _log(self, xd: tuple[float, ...], vd: tuple[float, ...]) -> None:
+        """Copy this step's internals into ``signals`` (3 floats per write; no allocation)."""
+        sig = self.signals
+        lam, zeta2, Fh = self.aux.lam, self.diff.zeta2, self.net.F_hat
+        for i in range(3):
+            sig[i] = xd[i]
+            sig[3 + i] = vd[i]
+            sig[6 + i] = self._z1[i]
+            sig[9 + i] = self._z2[i]
+            sig[12 + i] = self._alpha[i]
+            sig[15 + i] = zeta2[i]
+            sig[24 + i] = lam[i]
+        sig[21:24] = Fh
+        sig[33] = self.rho
+
+
+assert (_O["x1d"], _O["x1d_dot"], _O["z1"], _O["z2"], _O["alpha"], _O["zeta2"], _O["s"], _O["F_hat"],
+        _O["lam"], _O["v"], _O["tau"], _O["rho_hat"]) == (0, 3, 6, 9, 12, 15, 18, 21, 24, 27, 30, 33)
+
+
+class BLFDSC(DSCController):
+    """Neural adaptive dynamic surface control with barrier Lyapunov functions and anti-windup (eq. 26)."""
+
+    name = "blf-dsc"
+    barrier = True
+    saturating = True
+
+
+class QuadraticDSC(DSCController):
+    """The paper's comparison: quadratic Lyapunov functions, no compensator, unsaturated (eq. 47)."""
+
+    name = "quadratic-dsc"
+    barrier = False
+    saturating = False

@@ -1,0 +1,96 @@
+"""Run metrics (SYSTEM.md contract ``metrics.json``) and the ``trace.csv`` writer — out of the loop.
+
+Both work on whole logged arrays after a run; nothing here is called from a control step.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+from collections.abc import Sequence
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+#: the columns every trace.csv starts with (SYSTEM.md contract)
+TRACE_COLUMNS = (
+    "t", "x", "y", "theta", "vx", "vy", "omega", "x_d", "y_d", "theta_d",
+    "tau1", "tau2", "tau3", "v1", "v2", "v3",
+)
+
+
+def run_metrics(
+    controller: str,
+    t: np.ndarray,
+    x1: np.ndarray,
+    x2: np.ndarray,
+    x1d: np.ndarray,
+    tau: np.ndarray,
+    v: np.ndarray,
+    kc1: Sequence[float],
+    kc2: Sequence[float],
+    tau_min: Sequence[float],
+    tau_max: Sequence[float],
+    Ts: float,
+) -> dict[str, Any]:
+    """The metrics of SYSTEM.md from full-rate logs (one row per control step).
+
+    ``violation_time_s`` {x1, x2} is the time during which any axis is at or beyond its bound;
+    ``violation_time_s_axis`` gives it per axis.
+    """
+    n = len(t)
+    assert n > 0 and x1.shape == (n, 3) and tau.shape == (n, 3)
+    kc1a, kc2a = np.asarray(kc1, float), np.asarray(kc2, float)
+    r1 = np.abs(x1) / kc1a
+    r2 = np.abs(x2) / kc2a
+    v1 = r1 >= 1.0
+    v2 = r2 >= 1.0
+    e = x1 - x1d
+    tail = e[int(0.8 * n) :] if n >= 5 else e
+    lo, hi = -np.asarray(tau_min, float), np.asarray(tau_max, float)
+    sat = (v < lo - 1e-12) | (v > hi + 1e-12)
+    return {
+        "controller": controller,
+        "duration_s": float(n * Ts),
+        "steps": int(n),
+        "max_state_ratio": {"x1": _l(r1.max(axis=0)), "x2": _l(r2.max(axis=0))},
+        "violation_time_s": {"x1": float(v1.any(axis=1).sum() * Ts), "x2": float(v2.any(axis=1).sum() * Ts)},
+        "violation_time_s_axis": {"x1": _l(v1.sum(axis=0) * Ts), "x2": _l(v2.sum(axis=0) * Ts)},
+        "max_abs_torque": _l(np.abs(tau).max(axis=0)),
+        "max_abs_demand": _l(np.abs(v).max(axis=0)),
+        "rms_error": _l(np.sqrt(np.mean(e**2, axis=0))),
+        "final_rms_error": _l(np.sqrt(np.mean(tail**2, axis=0))),
+        "saturation_fraction": _l(sat.mean(axis=0)),
+    }
+
+
+def _l(a: np.ndarray) -> list[float]:
+    return [_f(x) for x in np.asarray(a, float).tolist()]
+
+
+def _f(x: float) -> float | None:
+    return x if math.isfinite(x) else None  # JSON has no NaN/Inf: null
+
+
+def write_metrics(path: Path, metrics: dict[str, Any]) -> None:
+    path.write_text(json.dumps(metrics, indent=2, allow_nan=False) + "\n", encoding="utf-8")
+
+
+def write_trace(path: Path, columns: Sequence[str], data: np.ndarray) -> None:
+    """Header row, then one row per logged step (``%.9g``: full float32, ample for float64 states)."""
+    assert data.ndim == 2 and data.shape[1] == len(columns)
+    assert tuple(columns[: len(TRACE_COLUMNS)]) == TRACE_COLUMNS
+    fmt = ",".join(["%.9g"] * len(columns))
+    with path.open("w", encoding="utf-8", newline="") as fh:
+        fh.write(",".join(columns) + "\n")
+        fh.write("\n".join(fmt % tuple(row) for row in data.tolist()))
+        fh.write("\n")
+
+
+def read_trace(path: Path) -> tuple[list[str], np.ndarray]:
+    """Read a trace.csv back (for plots and tests)."""
+    with path.open(encoding="utf-8") as fh:
+        cols = fh.readline().strip().split(",")
+    data = np.loadtxt(path, delimiter=",", skiprows=1, ndmin=2)
+    return cols, data

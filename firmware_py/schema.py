@@ -1,0 +1,248 @@
+"""Declare-once configuration schema machinery (after ros2_controllers' parameter YAML).
+
+Each configuration section is a frozen dataclass whose fields are declared with :func:`param`:
+type, unit, bounds and a one-line description, all in one place. From that one declaration come
+
+* parsing and validation of a YAML mapping (:func:`parse_section`): unknown keys, wrong types, wrong shapes
+  and out-of-range values are reported with their key path (``dsc.kb1[2]: must be > 0, got -0.1``);
+* the defaults;
+* the configuration reference in the README (:func:`describe`).
+
+Cross-field conditions (feasibility of CONTROL.md §3) live with the root config, not here.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import difflib
+import math
+import types
+import typing
+from collections.abc import Callable, Iterator
+from typing import Any, TypeVar
+
+#: a 3-vector (per axis or per wheel); YAML gives a list of three numbers or one number for all three.
+Vec3 = tuple[float, float, float]
+
+
+class ConfigError(Exception):
+    """Invalid configuration: one line per problem, each naming the key path."""
+
+    def __init__(self, problems: list[str]) -> None:
+        self.problems = list(problems)
+        super().__init__("\n".join(self.problems))
+
+
+def param(
+    default: Any = dataclasses.MISSING,
+    doc: str = "",
+    unit: str = "",
+    *,
+    gt: float | None = None,
+    ge: float | None = None,
+    lt: float | None = None,
+    le: float | None = None,
+    choices: tuple[str, ...] | None = None,
+    default_factory: Callable[[], Any] | None = None,
+) -> Any:
+    """Declare one configuration field: default, description, unit and bounds."""
+    meta = {"doc": doc, "unit": unit, "gt": gt, "ge": ge, "lt": lt, "le": le, "choices": choices}
+    if default_factory is not None:
+        return dataclasses.field(default_factory=default_factory, metadata=meta)
+    return dataclasses.field(default=default, metadata=meta)
+
+
+def section(cls: type, doc: str = "") -> Any:
+    """Declare a nested section field whose default is the section's own defaults."""
+    return dataclasses.field(default_factory=cls, metadata={"doc": doc or (cls.__doc__ or "").strip()})
+
+
+def _is_vec3(tp: Any) -> bool:
+    return tp == Vec3
+
+
+def _type_name(tp: Any) -> str:
+    if _is_vec3(tp):
+        return "list of 3 numbers"
+    if tp is float:
+        return "number"
+    if tp is int:
+        return "integer"
+    if tp is bool:
+        return "true/false"
+    if tp is str:
+        return "string"
+    origin = typing.get_origin(tp)
+    if origin is tuple:
+        return "list of integers" if typing.get_args(tp)[0] is int else "list of numbers"
+    return getattr(tp, "__name__", str(tp))
+
+
+def _is_number(v: Any) -> bool:
+    return isinstance(v, (int, float)) and not isinstance(v, bool)
+
+
+def _check_bounds(path: str, v: float, meta: dict[str, Any], problems: list[str]) -> None:
+    if not math.isfinite(v):
+        problems.append(f"{path}: must be a finite number, got {v!r}")
+        return
+    for key, ok, word in (
+        ("gt", lambda b: v > b, ">"),
+        ("ge", lambda b: v >= b, ">="),
+        ("lt", lambda b: v < b, "<"),
+        ("le", lambda b: v <= b, "<="),
+    ):
+        b = meta.get(key)
+        if b is not None and not ok(b):
+            problems.append(f"{path}: must be {word} {b:g}, got {v!r}")
+
+
+def _convert(path: str, value: Any, tp: Any, meta: dict[str, Any], problems: list[str]) -> Any:
+    """Convert one YAML value to the declared type, appending problems; returns None on failure."""
+    if dataclasses.is_dataclass(tp):
+        return parse_section(tp, value, path, problems)
+    if _is_vec3(tp):
+        if _is_number(value):
+            value = [value] * 3
+        if not isinstance(value, list) or len(value) != 3:
+            shape = f"a list of {len(value)}" if isinstance(value, list) else type(value).__name__
+            problems.append(f"{path}: expected a list of 3 numbers (or one number for all three), got {shape}")
+            return None
+        out = []
+        for i, v in enumerate(value):
+            if not _is_number(v):
+                problems.append(f"{path}[{i}]: expected a number, got {v!r}")
+                return None
+            _check_bounds(f"{path}[{i}]", float(v), meta, problems)
+            out.append(float(v))
+        return tuple(out)
+    origin = typing.get_origin(tp)
+    if origin is tuple:  # variable-length tuple[int, ...] / tuple[float, ...]
+        elem = typing.get_args(tp)[0]
+        if not isinstance(value, list):
+            problems.append(f"{path}: expected a list, got {type(value).__name__}")
+            return None
+        out = []
+        for i, v in enumerate(value):
+            if elem is int and (not isinstance(v, int) or isinstance(v, bool)):
+                problems.append(f"{path}[{i}]: expected an integer, got {v!r}")
+                return None
+            if elem is float and not _is_number(v):
+                problems.append(f"{path}[{i}]: expected a number, got {v!r}")
+                return None
+            _check_bounds(f"{path}[{i}]", float(v), meta, problems)
+            out.append(elem(v))
+        return tuple(out)
+    if tp is float:
+        if not _is_number(value):
+            problems.append(f"{path}: expected a number, got {value!r}")
+            return None
+        _check_bounds(path, float(value), meta, problems)
+        return float(value)
+    if tp is int:
+        if not isinstance(value, int) or isinstance(value, bool):
+            problems.append(f"{path}: expected an integer, got {value!r}")
+            return None
+        _check_bounds(path, float(value), meta, problems)
+        return value
+    if tp is bool:
+        if not isinstance(value, bool):
+            problems.append(f"{path}: expected true or false, got {value!r}")
+            return None
+        return value
+    if tp is str:
+        if not isinstance(value, str):
+            problems.append(f"{path}: expected a string, got {value!r}")
+            return None
+        choices = meta.get("choices")
+        if choices and value not in choices:
+            problems.append(f"{path}: must be one of {', '.join(choices)}; got {value!r}")
+            return None
+        return value
+    if isinstance(tp, types.UnionType) or typing.get_origin(tp) is typing.Union:  # X | None
+        if value is None:
+            return None
+        inner = [a for a in typing.get_args(tp) if a is not type(None)][0]
+        return _convert(path, value, inner, meta, problems)
+    raise AssertionError(f"schema type not supported: {tp!r} at {path}")
+
+
+T = TypeVar("T")
+
+
+def parse_section(cls: type[T], data: Any, path: str, problems: list[str]) -> T | None:
+    """Parse a YAML mapping into the section dataclass ``cls``; problems are appended with key paths."""
+    where = path or "the top level"
+    if data is None:
+        data = {}
+    if not isinstance(data, dict):
+        problems.append(f"{where}: expected a mapping of keys, got {type(data).__name__}")
+        return None
+    hints = typing.get_type_hints(cls)
+    fields = {f.name: f for f in dataclasses.fields(cls)}  # type: ignore[arg-type]
+    for key in data:
+        if key not in fields:
+            near = difflib.get_close_matches(str(key), list(fields), n=1)
+            hint = f" (did you mean '{near[0]}'?)" if near else f" (allowed: {', '.join(fields)})"
+            problems.append(f"{_join(path, str(key))}: unknown key{hint}")
+    kwargs: dict[str, Any] = {}
+    ok = True
+    for name, f in fields.items():
+        p = _join(path, name)
+        if name in data:
+            v = _convert(p, data[name], hints[name], dict(f.metadata), problems)
+            if v is None and data[name] is not None:
+                ok = False
+                continue
+            kwargs[name] = v
+        elif f.default is dataclasses.MISSING and f.default_factory is dataclasses.MISSING:
+            problems.append(f"{p}: missing required key ({f.metadata.get('doc', '')})")
+            ok = False
+    if not ok:
+        return None
+    try:
+        return cls(**kwargs)
+    except (TypeError, ValueError) as e:  # a section's own __post_init__ check
+        problems.append(f"{where}: {e}")
+        return None
+
+
+def _join(path: str, key: str) -> str:
+    return f"{path}.{key}" if path else key
+
+
+def walk(cls: type, path: str = "") -> Iterator[tuple[str, Any, dataclasses.Field[Any]]]:
+    """Yield (key path, type, field) for every leaf parameter of a section, depth first."""
+    hints = typing.get_type_hints(cls)
+    for f in dataclasses.fields(cls):
+        p = _join(path, f.name)
+        tp = hints[f.name]
+        if dataclasses.is_dataclass(tp):
+            yield from walk(tp, p)
+        else:
+            yield p, tp, f
+
+
+def describe(cls: type) -> str:
+    """The configuration reference as a Markdown table, generated from the declarations."""
+    rows = ["| key | type | unit | default | allowed | description |", "|---|---|---|---|---|---|"]
+    for p, tp, f in walk(cls):
+        m = f.metadata
+        if f.default is not dataclasses.MISSING:
+            d = f.default
+        elif f.default_factory is not dataclasses.MISSING:
+            d = f.default_factory()
+        else:
+            d = "(required)"
+        if isinstance(d, tuple):
+            d = "[" + ", ".join(f"{x:g}" if isinstance(x, float) else str(x) for x in d) + "]"
+        allowed = []
+        for key, word in (("gt", ">"), ("ge", "≥"), ("lt", "<"), ("le", "≤")):
+            if m.get(key) is not None:
+                allowed.append(f"{word} {m[key]:g}")
+        if m.get("choices"):
+            allowed.append(" \\| ".join(m["choices"]))
+        rows.append(
+            f"| `{p}` | {_type_name(tp)} | {m.get('unit', '')} | {d} | {', '.join(allowed)} | {m.get('doc', '')} |"
+        )
+    return "\n".join(rows)

@@ -1,0 +1,1 @@
+"""Hardware-in-the-loop: the robot's stand-in (plant, motor-driver emulators, buses)."""
