@@ -19,7 +19,7 @@ import yaml
 from firmware_py.model import RobotParams
 from firmware_py.schema import ConfigError, Vec3, param, parse_section, section
 
-__all__ = ["Config", "ConfigError", "load_config", "parse_config", "feasibility_problems"]
+__all__ = ["Config", "ConfigError", "feasibility_problems", "load_config", "parse_config"]
 
 
 @dataclass(frozen=True)
@@ -211,7 +211,7 @@ class Config:
     dsc: DSCConfig = section(DSCConfig)
     pd: PDConfig = section(PDConfig)
     sim: SimConfig = section(SimConfig)
-    source: str = field(default="<defaults>", metadata={"doc": "where the config came from (not a YAML key)"})
+    source: str = field(default="<defaults>", metadata={"doc": "where the config came from", "internal": True})
 
 
 def _feasibility(cfg: Config) -> list[str]:
@@ -279,7 +279,7 @@ def warnings_for(cfg: Config) -> list[str]:
     """Conditions that are allowed but worth telling the user (e.g. kb2 above the conservative bound)."""
     from firmware_py.reference import make_reference
 
-    A0, A1 = make_reference(cfg.reference).bounds()
+    _A0, A1 = make_reference(cfg.reference).bounds()
     out = []
     c, d = cfg.constraints, cfg.dsc
     for i in range(3):
@@ -337,8 +337,6 @@ def load_config(path: str | Path | None = None) -> Config:
         data = {}
     if not isinstance(data, dict):
         raise ConfigError([f"{path}: the top level must be a mapping of sections, got {type(data).__name__}"])
-    if "source" in data:
-        raise ConfigError(["source: unknown key (reserved)"])
     return parse_config(data, source=str(path))
 
 

@@ -83,9 +83,11 @@ class WheelStateEstimator:
         Standard deviation of the speed measurement [rad/s, wheel side] (ODrive ``vel_estimate`` noise, or the
         DJI 1-rpm resolution, 2π/60/gear_ratio/√12, plus its jitter).
     accel_psd : float
-        Spectral density q of the unmodelled wheel acceleration [(rad/s²)²/Hz = rad²/s³]. The default, 1.0,
-        covers friction + coupling of the paper robot (|a| ≲ 0.3 rad/s²) changing within ~0.1 s, and input
-        disturbances of a few tenths of N·m.
+        Spectral density q of the unmodelled wheel acceleration [(rad/s²)²/Hz = rad²/s³]. The default, 0.1,
+        suits the paper robot (CONTROL.md §5): friction + coupling ≲ 0.3 rad/s², τ_d ≲ 2.5 rad/s² but slow;
+        with an 8192-cpr encoder at 1 kHz the wheel-speed error is then ≈ 0.013 rad/s RMS, and an unmodelled
+        0.3 N·m torque step biases it by only ≈ 0.002 rad/s (below the noise — hence no bias state). Raise it
+        for drives with Coulomb friction, backlash or cogging (faster, noisier); lower it for smoother output.
     init_speed_sigma : float
         Standard deviation of the initial wheel speed [rad/s] (the speed given to :meth:`start`).
     dt_rtol : float
@@ -102,7 +104,7 @@ class WheelStateEstimator:
         wrapped_angle: bool = False,
         angle_sigma: float | None = None,
         speed_sigma: float = 0.05,
-        accel_psd: float = 1.0,
+        accel_psd: float = 0.1,
         init_speed_sigma: float = 0.5,
         dt_rtol: float = 0.02,
     ) -> None:

@@ -194,7 +194,7 @@ class ReducedModel:
         :meth:`g_inv_apply` and :meth:`g_apply`, which do not depend on the friction c.
     """
 
-    __slots__ = ("L", "a1", "a2", "a3", "b1", "b2", "_gi_xy", "_gi_w")
+    __slots__ = ("L", "_gi_w", "_gi_xy", "a1", "a2", "a3", "b1", "b2")
 
     def __init__(self, p: RobotParams) -> None:
         self.L = p.L

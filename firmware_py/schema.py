@@ -162,7 +162,7 @@ def _convert(path: str, value: Any, tp: Any, meta: dict[str, Any], problems: lis
     if isinstance(tp, types.UnionType) or typing.get_origin(tp) is typing.Union:  # X | None
         if value is None:
             return None
-        inner = [a for a in typing.get_args(tp) if a is not type(None)][0]
+        inner = next(a for a in typing.get_args(tp) if a is not type(None))
         return _convert(path, value, inner, meta, problems)
     raise AssertionError(f"schema type not supported: {tp!r} at {path}")
 
@@ -179,7 +179,7 @@ def parse_section(cls: type[T], data: Any, path: str, problems: list[str]) -> T 
         problems.append(f"{where}: expected a mapping of keys, got {type(data).__name__}")
         return None
     hints = typing.get_type_hints(cls)
-    fields = {f.name: f for f in dataclasses.fields(cls)}  # type: ignore[arg-type]
+    fields = {f.name: f for f in dataclasses.fields(cls) if not f.metadata.get("internal")}  # type: ignore[arg-type]
     for key in data:
         if key not in fields:
             near = difflib.get_close_matches(str(key), list(fields), n=1)
@@ -215,6 +215,8 @@ def walk(cls: type, path: str = "") -> Iterator[tuple[str, Any, dataclasses.Fiel
     """Yield (key path, type, field) for every leaf parameter of a section, depth first."""
     hints = typing.get_type_hints(cls)
     for f in dataclasses.fields(cls):
+        if f.metadata.get("internal"):
+            continue
         p = _join(path, f.name)
         tp = hints[f.name]
         if dataclasses.is_dataclass(tp):

@@ -16,7 +16,7 @@ class AuxiliarySystem:
         Nominal model providing G(θ).
     """
 
-    __slots__ = ("K_lambda", "model", "lam")
+    __slots__ = ("K_lambda", "lam", "model")
 
     def __init__(self, K_lambda: float, model: ReducedModel) -> None:
         self.K_lambda = float(K_lambda)

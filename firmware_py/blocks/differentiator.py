@@ -35,7 +35,7 @@ class LevantDifferentiator:
         Number of channels (3 for x, y, θ).
     """
 
-    __slots__ = ("lambda1", "lambda2", "substeps", "n", "zeta1", "zeta2")
+    __slots__ = ("lambda1", "lambda2", "n", "substeps", "zeta1", "zeta2")
 
     def __init__(self, lambda1: float, lambda2: float, substeps: int = 10, n: int = 3) -> None:
         self.lambda1, self.lambda2, self.substeps, self.n = float(lambda1), float(lambda2), int(substeps), n

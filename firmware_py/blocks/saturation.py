@@ -12,7 +12,7 @@ class Saturation:
         Magnitude of the lower limit and the upper limit [N·m] (τ ∈ [−tau_min, tau_max]).
     """
 
-    __slots__ = ("lo", "hi")
+    __slots__ = ("hi", "lo")
 
     def __init__(self, tau_min: tuple[float, ...], tau_max: tuple[float, ...]) -> None:
         assert all(t > 0 for t in tau_min) and all(t > 0 for t in tau_max)
