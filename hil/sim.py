@@ -6,7 +6,6 @@ logged in memory (metrics use every step); ``trace.csv`` keeps every ``sim.trace
 
 from __future__ import annotations
 
-import math
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -76,7 +75,7 @@ def simulate(cfg: Config, controller: str | Controller, duration: float | None =
     """Run one controller on the plant for ``duration`` (default: ``sim.horizon``)."""
     ctrl = make_controller(controller, cfg) if isinstance(controller, str) else controller
     Ts = cfg.sim.Ts
-    n = int(round((duration if duration is not None else cfg.sim.horizon) / Ts))
+    n = round((duration if duration is not None else cfg.sim.horizon) / Ts)
     plant = RigidBodyPlant(cfg.plant)
     plant.reset(cfg.initial.x1, cfg.initial.x2)
     log = np.zeros((n, LOG_WIDTH))
