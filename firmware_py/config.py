@@ -195,8 +195,86 @@ class SimConfig:
     """Numerical simulation and control period."""
 
     horizon: float = param(50.0, "run length", "s", gt=0, le=86400)
-    Ts: float = param(0.001, "control period (zero-order hold)", "s", gt=0, le=1.0)
+    Ts: float = param(0.001, "control period of every loop: sim, HIL, robot (zero-order hold)", "s", gt=0, le=1.0)
     trace_every: int = param(10, "write every n-th step to trace.csv (metrics use every step)", "", ge=1)
+
+
+@dataclass(frozen=True)
+class MotorsConfig:
+    """The wheel drives on the CAN bus (one per wheel, in wheel order)."""
+
+    protocol: str = param("odrive", "motor-driver protocol", choices=("odrive", "dji"))
+    node_ids: tuple[int, ...] = param((), "bus address per wheel (ODrive 0..63, DJI 1..8); empty: 0,1,2 / 1,2,3")
+    gear_ratio: Vec3 = param((1.0, 1.0, 1.0), "motor revolutions per wheel revolution", "", gt=0)
+    direction: tuple[int, ...] = param((1, 1, 1), "+1 or −1 per wheel (motor sense vs wheel sense)")
+    torque_constant: Vec3 = param((0.0156, 0.0156, 0.0156), "motor torque per ampere (current-commanded drivers: "
+                                  "DJI; M3508 rotor ≈ 0.3/19.2)", "N·m/A", gt=0)
+
+    def __post_init__(self) -> None:
+        if self.node_ids and len(self.node_ids) != 3:
+            raise ValueError(f"motors.node_ids: expected 3 node ids, got {len(self.node_ids)}")
+        if len(set(self.node_ids)) != len(self.node_ids):
+            raise ValueError(f"motors.node_ids: must be distinct, got {list(self.node_ids)}")
+        if len(self.direction) != 3 or any(d not in (1, -1) for d in self.direction):
+            raise ValueError(f"motors.direction: expected three values of +1 or −1, got {list(self.direction)}")
+
+    def ids(self) -> tuple[int, int, int]:
+        """The node ids, with the protocol's default when none are configured."""
+        if self.node_ids:
+            return self.node_ids  # type: ignore[return-value]
+        return (0, 1, 2) if self.protocol == "odrive" else (1, 2, 3)
+
+
+@dataclass(frozen=True)
+class BusConfig:
+    """The CAN bus (python-can interface)."""
+
+    interface: str = param("virtual", "python-can interface", choices=("virtual", "socketcan", "socketcand"))
+    channel: str = param("vcan0", "interface channel (can0 on the robot; vcan0 or a virtual bus name in HIL)")
+    bitrate: int = param(1_000_000, "nominal bit rate (bus-load figures; the kernel sets the real one)", "bit/s",
+                         gt=0)
+    host: str = param("127.0.0.1", "socketcand hub address (loopback only)")
+    port: int = param(29536, "socketcand hub TCP port (0: pick a free one)", "", ge=0, le=65535)
+
+
+@dataclass(frozen=True)
+class LoopConfig:
+    """The fixed-rate control loop (period: sim.Ts)."""
+
+    clock: str = param("lockstep", "lockstep: wait for the plant each cycle; realtime: wall-clock deadlines",
+                       choices=("lockstep", "realtime"))
+    lockstep_timeout_s: float = param(0.5, "lockstep across processes: longest wait for a cycle's feedback", "s",
+                                      gt=0)
+    spin_s: float = param(0.0002, "realtime: busy-wait before each deadline", "s", ge=0, le=0.01)
+    sched_fifo: bool = param(False, "realtime: SCHED_FIFO (needs root or CAP_SYS_NICE)")
+    priority: int = param(50, "SCHED_FIFO priority", "", ge=1, le=99)
+    mlockall: bool = param(False, "realtime: lock all memory (mlockall)")
+    cpus: tuple[int, ...] = param((), "realtime: CPU affinity (empty: unchanged)")
+    gc_freeze: bool = param(True, "freeze and disable the garbage collector while running")
+    telemetry_rows: int = param(200_000, "rows of the in-memory telemetry ring", "", ge=100)
+
+
+@dataclass(frozen=True)
+class EstimatorConfig:
+    """Kalman filter per wheel (filterpy) and odometry."""
+
+    encoder_cpr: int = param(8192, "encoder counts per motor revolution", "", ge=1)
+    speed_sigma: float = param(0.05, "std of a speed measurement", "rad/s", gt=0)
+    accel_psd: float = param(2.0, "process noise: white wheel-acceleration PSD", "(rad/s²)²/Hz", gt=0)
+    use_speed: bool = param(True, "also use the driver's speed measurement (not only the angle)")
+
+
+@dataclass(frozen=True)
+class HILConfig:
+    """The plant simulator's motor-driver emulation (what a real driver would do on the bus)."""
+
+    encoder_rate_hz: float = param(1000.0, "ODrive cyclic Get_Encoder_Estimates rate (realtime plant)", "Hz", gt=0)
+    heartbeat_rate_hz: float = param(10.0, "ODrive heartbeat rate", "Hz", gt=0)
+    watchdog_timeout_s: float = param(0.1, "driver watchdog: no command for this long → idle / zero current",
+                                      "s", ge=0)
+    pos_noise_counts: float = param(0.0, "encoder angle noise std (before quantisation)", "counts", ge=0)
+    vel_noise: float = param(0.0, "speed measurement noise std", "rev/s", ge=0)
+    seed: int = param(1, "random seed of noise and faults", "", ge=0)
 
 
 @dataclass(frozen=True)
@@ -211,6 +289,11 @@ class Config:
     dsc: DSCConfig = section(DSCConfig)
     pd: PDConfig = section(PDConfig)
     sim: SimConfig = section(SimConfig)
+    motors: MotorsConfig = section(MotorsConfig)
+    bus: BusConfig = section(BusConfig)
+    loop: LoopConfig = section(LoopConfig)
+    estimator: EstimatorConfig = section(EstimatorConfig)
+    hil: HILConfig = section(HILConfig)
     source: str = field(default="<defaults>", metadata={"doc": "where the config came from", "internal": True})
 
 

@@ -34,6 +34,11 @@ def _parser() -> argparse.ArgumentParser:
     d = sub.add_parser("describe-config", help="print the configuration reference (Markdown)")
     d.set_defaults()
 
+    pl = sub.add_parser("plot", help="redraw the figures of a run folder from its trace.csv files")
+    pl.add_argument("dir", type=Path, help="DIR/<controller>/trace.csv (as written by omr sim), or one run folder")
+    pl.add_argument("--config", type=Path, default=None,
+                    help="bounds from this config (default: bounds.json beside each trace, else embedded paper)")
+
     from tools import cli_hil
 
     cli_hil.add_parsers(sub)
@@ -107,6 +112,15 @@ def cmd_check_config(a: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_plot(a: argparse.Namespace) -> int:
+    from tools import figures
+
+    written = figures.plot_dir(a.dir, _load(a.config) if a.config is not None else None)
+    for folder, pngs in written.items():
+        print(f"{folder}: " + ", ".join(p.name for p in pngs))
+    return 0
+
+
 def cmd_describe_config(a: argparse.Namespace) -> int:
     from firmware_py.config import Config
     from firmware_py.schema import describe
@@ -122,7 +136,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     from tools import cli_hil
 
     handlers = {"sim": cmd_sim, "check-config": cmd_check_config, "describe-config": cmd_describe_config,
-                **cli_hil.HANDLERS}
+                "plot": cmd_plot, **cli_hil.HANDLERS}
     try:
         return handlers[a.cmd](a)
     except ConfigError as e:
