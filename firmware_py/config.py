@@ -17,6 +17,7 @@ from typing import Any
 import yaml
 
 from firmware_py.model import RobotParams
+from firmware_py.safety import SafetyConfig, safety_problems
 from firmware_py.schema import ConfigError, Vec3, param, parse_section, section
 
 __all__ = ["Config", "ConfigError", "feasibility_problems", "load_config", "parse_config"]
@@ -199,30 +200,52 @@ class SimConfig:
     trace_every: int = param(10, "write every n-th step to trace.csv (metrics use every step)", "", ge=1)
 
 
-@dataclass(frozen=True)
-class MotorsConfig:
-    """The wheel drives on the CAN bus (one per wheel, in wheel order)."""
+def _check_drives(name: str, node_ids: tuple[int, ...], direction: tuple[int, ...]) -> None:
+    if len(node_ids) != 3 or len(set(node_ids)) != 3:
+        raise ValueError(f"motors.{name}.node_ids: expected 3 distinct node ids, got {list(node_ids)}")
+    if len(direction) != 3 or any(d not in (1, -1) for d in direction):
+        raise ValueError(f"motors.{name}.direction: expected three values of +1 or −1, got {list(direction)}")
 
-    protocol: str = param("odrive", "motor-driver protocol", choices=("odrive", "dji"))
-    node_ids: tuple[int, ...] = param((), "bus address per wheel (ODrive 0..63, DJI 1..8); empty: 0,1,2 / 1,2,3")
+
+@dataclass(frozen=True)
+class ODriveDrivesConfig:
+    """Three ODrive axes (CANSimple), one per wheel."""
+
+    node_ids: tuple[int, ...] = param((0, 1, 2), "axis node id per wheel (axis.config.can.node_id, 0..63)")
     gear_ratio: Vec3 = param((1.0, 1.0, 1.0), "motor revolutions per wheel revolution", "", gt=0)
     direction: tuple[int, ...] = param((1, 1, 1), "+1 or −1 per wheel (motor sense vs wheel sense)")
-    torque_constant: Vec3 = param((0.0156, 0.0156, 0.0156), "motor torque per ampere (current-commanded drivers: "
-                                  "DJI; M3508 rotor ≈ 0.3/19.2)", "N·m/A", gt=0)
+    torque_constant: Vec3 = param((0.04, 0.04, 0.04), "motor torque per ampere (information only: ODrive takes "
+                                  "torque commands)", "N·m/A", gt=0)
 
     def __post_init__(self) -> None:
-        if self.node_ids and len(self.node_ids) != 3:
-            raise ValueError(f"motors.node_ids: expected 3 node ids, got {len(self.node_ids)}")
-        if len(set(self.node_ids)) != len(self.node_ids):
-            raise ValueError(f"motors.node_ids: must be distinct, got {list(self.node_ids)}")
-        if len(self.direction) != 3 or any(d not in (1, -1) for d in self.direction):
-            raise ValueError(f"motors.direction: expected three values of +1 or −1, got {list(self.direction)}")
+        _check_drives("odrive", self.node_ids, self.direction)
 
-    def ids(self) -> tuple[int, int, int]:
-        """The node ids, with the protocol's default when none are configured."""
-        if self.node_ids:
-            return self.node_ids  # type: ignore[return-value]
-        return (0, 1, 2) if self.protocol == "odrive" else (1, 2, 3)
+
+@dataclass(frozen=True)
+class DJIDrivesConfig:
+    """Three DJI C620 ESCs with M3508 motors (current commands), one per wheel."""
+
+    node_ids: tuple[int, ...] = param((1, 2, 3), "ESC id per wheel (1..8)")
+    gear_ratio: Vec3 = param((3591 / 187,) * 3, "M3508 gearbox: rotor revolutions per wheel revolution", "", gt=0)
+    direction: tuple[int, ...] = param((1, 1, 1), "+1 or −1 per wheel (motor sense vs wheel sense)")
+    torque_constant: Vec3 = param((0.3 / (3591 / 187),) * 3, "rotor torque per ampere (M3508: 0.3 N·m/A at the "
+                                  "gearbox output)", "N·m/A", gt=0)
+
+    def __post_init__(self) -> None:
+        _check_drives("dji", self.node_ids, self.direction)
+
+
+@dataclass(frozen=True)
+class MotorsConfig:
+    """The wheel drives on the CAN bus; ``protocol`` names which sub-section is used."""
+
+    protocol: str = param("odrive", "motor-driver protocol", choices=("odrive", "dji"))
+    odrive: ODriveDrivesConfig = section(ODriveDrivesConfig)
+    dji: DJIDrivesConfig = section(DJIDrivesConfig)
+
+    def drives(self) -> ODriveDrivesConfig | DJIDrivesConfig:
+        """The sub-section of the selected protocol."""
+        return getattr(self, self.protocol)  # type: ignore[no-any-return]
 
 
 @dataclass(frozen=True)
@@ -294,6 +317,7 @@ class Config:
     loop: LoopConfig = section(LoopConfig)
     estimator: EstimatorConfig = section(EstimatorConfig)
     hil: HILConfig = section(HILConfig)
+    safety: SafetyConfig = section(SafetyConfig)
     source: str = field(default="<defaults>", metadata={"doc": "where the config came from", "internal": True})
 
 
@@ -353,6 +377,7 @@ def _feasibility(cfg: Config) -> list[str]:
             problems.append(f"initial.x1[{i}]: {cfg.initial.x1[i]:g} is outside the bound kc1 = {c.kc1[i]:g}")
         if abs(cfg.initial.x2[i]) >= c.kc2[i]:
             problems.append(f"initial.x2[{i}]: {cfg.initial.x2[i]:g} is outside the bound kc2 = {c.kc2[i]:g}")
+    problems += safety_problems(cfg.safety, cfg.sim.Ts)
     if cfg.sim.Ts * 10 > cfg.sim.horizon:
         problems.append(f"sim.horizon: {cfg.sim.horizon:g} s is shorter than 10 control periods")
     return problems

@@ -45,7 +45,7 @@ def wheel_input_matrix(p: RobotParams) -> np.ndarray:
     Returns
     -------
     ndarray, shape (3, 3)
-        M_w [1/(kg·m)·…]: (1/r) M_w τ is in rad/s² for τ in N·m.
+        M_w [1/(kg·m)]; (1/r) M_w τ is in rad/s² for τ in N·m.
     """
     return wheel_matrix(0.0, p.L) @ input_matrix(0.0, p)
 
@@ -196,7 +196,14 @@ class WheelStateEstimator:
             self.angle[i] = kf.x[0]
             self.omega[i] = kf.x[1]
 
-    def update(self, dt: float, wheel_angle: FloatSeq, wheel_speed: FloatSeq | None, tau: FloatSeq) -> None:
+    def update(
+        self,
+        dt: float,
+        wheel_angle: FloatSeq,
+        wheel_speed: FloatSeq | None,
+        tau: FloatSeq,
+        fresh: Sequence[bool] | np.ndarray | None = None,
+    ) -> None:
         """Predict over dt with the held torques, then correct with the readings.
 
         Parameters
@@ -209,6 +216,9 @@ class WheelStateEstimator:
             Speed readings [rad/s, wheel side], or None for an angle-only update.
         tau : sequence of 3 float
             Wheel torques [N·m] commanded over the last dt (the command sent after the previous update).
+        fresh : sequence of 3 bool, optional
+            Which wheels have a new reading; a stale wheel is only predicted, and its predicted angle stands in
+            for the measured one in :attr:`angle_meas`. Default: all fresh.
         """
         u = self._u
         u[0] = tau[0]
@@ -222,6 +232,11 @@ class WheelStateEstimator:
             kf = self._kf[i]
             if predict:
                 kf.predict(u=u)
+            if fresh is not None and not fresh[i]:
+                x = kf.x
+                self.angle_meas[i] = self.angle[i] = x[0]
+                self.omega[i] = x[1]
+                continue
             phi = float(wheel_angle[i])
             if period > 0.0:
                 phi += period * math.floor((kf.x[0] - phi) / period + 0.5)
@@ -358,7 +373,12 @@ class StateEstimator:
         self._started = False
 
     def update(
-        self, t: float, wheel_angle: FloatSeq, wheel_speed: FloatSeq | None, tau_cmd: FloatSeq
+        self,
+        t: float,
+        wheel_angle: FloatSeq,
+        wheel_speed: FloatSeq | None,
+        tau_cmd: FloatSeq,
+        fresh: Sequence[bool] | np.ndarray | None = None,
     ) -> None:
         """Fuse one set of wheel readings taken at time t; writes ``x1`` and ``x2``.
 
@@ -372,6 +392,9 @@ class StateEstimator:
             Wheel speeds [rad/s, wheel side], or None when the drive does not report them.
         tau_cmd : sequence of 3 float
             Wheel torques [N·m] in effect since the previous update (ignored on the first one).
+        fresh : sequence of 3 bool, optional
+            Which wheels' readings are new since the previous update (default all); stale wheels are predicted
+            from their filter instead of re-fusing an old reading as if it were current.
         """
         wheels = self.wheels
         if not self._started:
@@ -381,6 +404,6 @@ class StateEstimator:
             self._t_prev = t
             self._started = True
             return
-        wheels.update(t - self._t_prev, wheel_angle, wheel_speed, tau_cmd)
+        wheels.update(t - self._t_prev, wheel_angle, wheel_speed, tau_cmd, fresh)
         self._t_prev = t
         self.odometry.update(wheels.angle_meas, wheels.omega)

@@ -1,17 +1,121 @@
-"""``omr hil``, ``omr plant`` and ``omr run`` (filled in with the CAN/HIL stack)."""
+"""``omr hil``, ``omr plant`` and ``omr run``: the controller on a CAN bus (HIL or the real robot)."""
 
 from __future__ import annotations
 
 import argparse
+import json
+import sys
+from pathlib import Path
 from typing import Any
 
-HANDLERS: dict[str, Any] = {}
+BUSES = ("virtual", "socketcand", "socketcan")
+PROTOCOLS = ("odrive", "dji")
+CLOCKS = ("lockstep", "realtime")
 
 
 def add_parsers(sub: Any) -> None:
     """Register the CAN-side subcommands on the ``omr`` parser."""
-    del sub
+    h = sub.add_parser("hil", help="the controller loop against the plant simulator over CAN")
+    h.add_argument("--config", type=Path, default=None, help="YAML config (default: embedded paper scenario)")
+    h.add_argument("--controller", choices=("blf-dsc", "quadratic-dsc", "pd"), default="blf-dsc")
+    h.add_argument("--bus", choices=BUSES, default="virtual")
+    h.add_argument("--channel", default=None, help="bus channel (default: config bus.channel; virtual: a fresh one)")
+    h.add_argument("--protocol", choices=PROTOCOLS, default=None, help="default: config motors.protocol")
+    h.add_argument("--clock", choices=CLOCKS, default=None, help="default: config loop.clock")
+    h.add_argument("--duration", type=float, default=None, help="run length [s] (default: sim.horizon)")
+    h.add_argument("--faults", type=Path, default=None, help="fault-injection scenario (config/faults/*.yaml)")
+    h.add_argument("--out", type=Path, default=Path("out/hil"))
+    h.add_argument("--log-format", choices=("blf", "asc"), default="blf", help="CAN log format")
+    h.add_argument("--port", type=int, default=None, help="socketcand hub port (default: a free one)")
+    h.add_argument("--no-figures", action="store_true")
+
+    p = sub.add_parser("plant", help="the plant simulator alone, answering on the bus as the motor drivers")
+    p.add_argument("--config", type=Path, required=True)
+    p.add_argument("--bus", choices=BUSES, required=True)
+    p.add_argument("--channel", required=True)
+    p.add_argument("--protocol", choices=PROTOCOLS, default=None)
+    p.add_argument("--clock", choices=CLOCKS, default="realtime")
+    p.add_argument("--duration", type=float, default=3600.0, help="stop after this many seconds (or SIGTERM)")
+    p.add_argument("--faults", type=Path, default=None)
+    p.add_argument("--log", type=Path, default=None, help="write the true state history here (.npz)")
+    p.add_argument("--port", type=int, default=None, help="socketcand hub port")
+
+    r = sub.add_parser("run", help="the real robot (socketcan), with the safety supervisor")
+    r.add_argument("--config", type=Path, required=True)
+    r.add_argument("--controller", choices=("blf-dsc", "quadratic-dsc", "pd"), default="blf-dsc")
+    r.add_argument("--duration", type=float, default=None)
+    r.add_argument("--out", type=Path, default=Path("out/run"))
 
 
-def _unused(a: argparse.Namespace) -> int:
-    return 0
+def _duration(v: float | None) -> None:
+    from tools.cli import UsageError
+
+    if v is not None and not v > 0:
+        raise UsageError(f"--duration: must be > 0 s, got {v:g}")
+
+
+def _check_faults(path: Path | None) -> None:
+    if path is not None:
+        from hil.faults import load_faults
+
+        load_faults(path)  # ConfigError → exit 2 before anything starts
+
+
+def cmd_hil(a: argparse.Namespace) -> int:
+    from firmware_py.config import load_config
+    from hil.runner import HILOptions, HILSetupError, run_hil
+    from tools.cli import summary_table
+
+    _duration(a.duration)
+    cfg = load_config(a.config)
+    _check_faults(a.faults)
+    o = HILOptions(controller=a.controller, bus=a.bus, channel=a.channel, protocol=a.protocol, clock=a.clock,
+                   duration=a.duration, faults=a.faults, out=a.out, figures=not a.no_figures,
+                   log_format=a.log_format, port=a.port)
+    try:
+        m, rc = run_hil(cfg, o)
+    except HILSetupError as e:
+        print(f"omr hil: {e}", file=sys.stderr)
+        return 1
+    print(summary_table([m]))
+    lp, cn, es, sf = m["loop"], m["can"], m["estimator"], m["safety"]
+    print(f"loop: {lp['clock']} {lp['rate_hz']:.0f} Hz, {lp['deadline_misses']} deadline misses, "
+          f"jitter p50/p99 {lp['jitter_us']['p50']:.0f}/{lp['jitter_us']['p99']:.0f} µs, "
+          f"step p50/p99 {lp['step_us']['p50']:.0f}/{lp['step_us']['p99']:.0f} µs")
+    print(f"can: {cn['protocol']} on {cn['interface']}: tx {cn['tx']}, rx {cn['rx']}, dropped {cn['dropped']}, "
+          f"rejected {cn['rejected']}, bus load {100 * cn['bus_load']:.1f} %")
+    print("estimator: velocity rms error " + ", ".join(f"{1000 * v:.2f}" for v in es["velocity_rms_error"])
+          + " mm/s, mrad/s")
+    print(f"safety: {sf['state']} ({sf['stop_reason']})")
+    folder = a.out / a.controller
+    print(f"results: {folder}/metrics.json, trace.csv, can.{a.log_format}" + ("" if a.no_figures else ", *.png"))
+    return rc
+
+
+def cmd_plant(a: argparse.Namespace) -> int:
+    from firmware_py.config import load_config
+    from hil.runner import run_plant
+
+    _duration(a.duration)
+    cfg = load_config(a.config)
+    _check_faults(a.faults)
+    return run_plant(cfg, a.bus, a.channel, a.protocol or cfg.motors.protocol, a.clock, a.duration, a.faults,
+                     a.log, a.port)
+
+
+def cmd_run(a: argparse.Namespace) -> int:
+    from firmware_py.config import load_config
+    from hil.runner import HILSetupError, run_robot
+
+    _duration(a.duration)
+    cfg = load_config(a.config)
+    try:
+        m, rc = run_robot(cfg, a.controller, a.duration, a.out)
+    except HILSetupError as e:
+        print(f"omr run: {e}", file=sys.stderr)
+        return 1
+    print(json.dumps(m["safety"]))
+    return rc
+
+
+HANDLERS: dict[str, Any] = {"hil": cmd_hil, "plant": cmd_plant, "run": cmd_run}

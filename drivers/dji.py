@@ -1,0 +1,275 @@
+"""DJI RoboMaster C620 ESC with M3508 motors (also C610/M2006 with other full-scale values).
+
+Frames (1 Mbit/s, standard ids, big-endian):
+
+* command 0x200: 4 × int16 current for ESC ids 1..4 (bytes 0–1 id 1, …, 6–7 id 4); 0x1FF likewise for ids 5..8.
+  −16384..16384 ↔ −20..20 A on a C620.
+* feedback 0x200 + id (id 1..8), 1 kHz: rotor angle u16 0..8191 (one rotor revolution, wraps), rotor speed
+  int16 [rpm], actual current int16 (command scale), temperature u8 [°C], byte 7 unused.
+
+The angle and speed are the rotor's: use the gearbox ratio as ``WheelConfig.gear_ratio`` and the torque
+constant at the rotor as ``WheelConfig.torque_constant`` (:func:`m3508_wheel` does it for an M3508).
+"""
+
+from __future__ import annotations
+
+import math
+import struct
+from collections.abc import Sequence
+
+import can
+
+from drivers.protocol import (
+    REJECT_DLC,
+    REJECT_FRAME_TYPE,
+    REJECT_NODE,
+    REJECT_UNKNOWN_ID,
+    REJECT_VALUE,
+    MotorProtocol,
+    ProtocolConfigError,
+)
+from drivers.wheel import WheelConfig, WheelFeedback
+
+COMMAND_ID_1_4 = 0x200
+COMMAND_ID_5_8 = 0x1FF
+FEEDBACK_ID_BASE = 0x200
+MIN_ESC_ID, MAX_ESC_ID = 1, 8
+
+#: Encoder counts per rotor revolution.
+ANGLE_COUNTS = 8192
+#: C620 current command range: ±16384 ↔ ±20 A. (C610: ±10000 ↔ ±10 A.)
+C620_FULL_SCALE_RAW = 16384
+C620_FULL_SCALE_A = 20.0
+#: M3508 gearbox reduction (3591/187 ≈ 19.2) and the datasheet torque constant at its output [N·m/A].
+M3508_GEAR_RATIO = 3591.0 / 187.0
+M3508_OUTPUT_TORQUE_CONSTANT = 0.3
+
+_TAU = 2.0 * math.pi
+_RAD_PER_COUNT = _TAU / ANGLE_COUNTS
+_RAD_S_PER_RPM = _TAU / 60.0
+#: Unwrapping uses the reported speeds only across gaps shorter than this [s].
+_SPEED_AIDED_MAX_GAP_S = 0.5
+
+_I16 = struct.Struct(">h")
+_COMMAND = struct.Struct(">hhhh")
+_FEEDBACK_U8 = struct.Struct(">HhhBx")
+
+
+def m3508_wheel(node_id: int, direction: int = 1, extra_ratio: float = 1.0) -> WheelConfig:
+    """A :class:`WheelConfig` for an M3508 (C620 ESC id ``node_id``) driving a wheel through ``extra_ratio``."""
+    return WheelConfig(
+        node_id=node_id,
+        gear_ratio=M3508_GEAR_RATIO * extra_ratio,
+        direction=direction,
+        torque_constant=M3508_OUTPUT_TORQUE_CONSTANT / M3508_GEAR_RATIO,
+    )
+
+
+def command_id(esc_id: int) -> int:
+    """0x200 for ESC ids 1..4, 0x1FF for 5..8."""
+    assert MIN_ESC_ID <= esc_id <= MAX_ESC_ID
+    return COMMAND_ID_1_4 if esc_id <= 4 else COMMAND_ID_5_8
+
+
+def command_slot(esc_id: int) -> int:
+    """Index 0..3 of the int16 carrying ``esc_id`` in its command frame."""
+    return (esc_id - 1) % 4
+
+
+def feedback_id(esc_id: int) -> int:
+    assert MIN_ESC_ID <= esc_id <= MAX_ESC_ID
+    return FEEDBACK_ID_BASE + esc_id
+
+
+def current_to_raw(
+    current_A: float, full_scale_raw: int = C620_FULL_SCALE_RAW, full_scale_A: float = C620_FULL_SCALE_A
+) -> int:
+    """Command value for ``current_A``, rounded and clamped to ±full_scale_raw (non-finite → 0)."""
+    if not math.isfinite(current_A):
+        return 0
+    raw = round(current_A * full_scale_raw / full_scale_A)
+    return max(-full_scale_raw, min(full_scale_raw, raw))
+
+
+def raw_to_current(
+    raw: int, full_scale_raw: int = C620_FULL_SCALE_RAW, full_scale_A: float = C620_FULL_SCALE_A
+) -> float:
+    return raw * full_scale_A / full_scale_raw
+
+
+def encode_command(c1: int, c2: int, c3: int, c4: int) -> bytes:
+    """Payload of a 0x200/0x1FF frame (raw int16 currents)."""
+    return _COMMAND.pack(c1, c2, c3, c4)
+
+
+def decode_command(data: bytes | bytearray) -> tuple[int, int, int, int]:
+    return _COMMAND.unpack_from(data)
+
+
+def pack_feedback(buf: bytearray, angle: int, rpm: int, current: int, temperature: int) -> None:
+    """Write a feedback payload (angle 0..8191, rpm and current int16, temperature 0..255) into ``buf``."""
+    _FEEDBACK_U8.pack_into(buf, 0, angle, rpm, current, temperature)
+
+
+def encode_feedback(angle: int, rpm: int, current: int, temperature: int) -> bytes:
+    return _FEEDBACK_U8.pack(angle, rpm, current, temperature)
+
+
+def decode_feedback(data: bytes | bytearray) -> tuple[int, int, int, int]:
+    """(angle 0..65535 as sent, rpm, current raw, temperature °C)."""
+    return _FEEDBACK_U8.unpack_from(data)
+
+
+class DJIProtocol(MotorProtocol):
+    """C620-class ESCs commanded in current; torque ↔ current via each wheel's torque constant.
+
+    Parameters
+    ----------
+    full_scale_raw, full_scale_current_A : int, float
+        The command scale: ±full_scale_raw ↔ ±full_scale_current_A (C620: 16384 ↔ 20 A).
+    current_limit_A : float or None
+        Clamp commands to ±this [A] (default: the full scale).
+    """
+
+    name = "dji"
+
+    def __init__(
+        self,
+        full_scale_raw: int = C620_FULL_SCALE_RAW,
+        full_scale_current_A: float = C620_FULL_SCALE_A,
+        current_limit_A: float | None = None,
+    ) -> None:
+        super().__init__()
+        if not (isinstance(full_scale_raw, int) and 0 < full_scale_raw <= 32767):
+            raise ProtocolConfigError(f"dji: full_scale_raw must be an int in 1..32767, got {full_scale_raw!r}")
+        if not (math.isfinite(full_scale_current_A) and full_scale_current_A > 0.0):
+            raise ProtocolConfigError(f"dji: full_scale_current_A must be > 0, got {full_scale_current_A!r}")
+        limit = full_scale_current_A if current_limit_A is None else current_limit_A
+        if not (math.isfinite(limit) and 0.0 < limit <= full_scale_current_A):
+            raise ProtocolConfigError(
+                f"dji: current_limit_A must be in (0, {full_scale_current_A}] A, got {current_limit_A!r}"
+            )
+        self._full_scale_raw = full_scale_raw
+        self._A_per_raw = full_scale_current_A / full_scale_raw
+        self._raw_limit = min(full_scale_raw, round(limit / self._A_per_raw))
+        self._tx: list[can.Message] = []
+        self._slots: list[tuple[bytearray, int, float]] = []  # (frame data, byte offset, raw per N·m)
+        self._index: dict[int, int] = {}
+        self._torque_constant: list[float] = []
+        # multi-turn unwrapping state, per wheel
+        self._count: list[int] = []
+        self._prev_raw: list[int] = []
+        self._prev_rpm: list[int] = []
+        self._prev_t: list[float] = []
+
+    def _configure(self, wheels: tuple[WheelConfig, ...]) -> None:
+        for w in wheels:
+            if not MIN_ESC_ID <= w.node_id <= MAX_ESC_ID:
+                raise ProtocolConfigError(f"dji: ESC id (node_id) must be 1..8, got {w.node_id}")
+            if w.torque_constant is None:
+                raise ProtocolConfigError(
+                    f"dji: wheel with ESC id {w.node_id} needs torque_constant [N·m/A at the rotor]"
+                    " (M3508: 0.3 / (3591/187) ≈ 0.0156)"
+                )
+        frames: dict[int, can.Message] = {}
+        for w in sorted(wheels, key=lambda w: w.node_id):
+            cid = command_id(w.node_id)
+            if cid not in frames:
+                frames[cid] = can.Message(arbitration_id=cid, is_extended_id=False, data=bytearray(8))
+        self._tx = [frames[c] for c in sorted(frames, reverse=True)]  # 0x200 first
+        self._slots = [
+            (
+                frames[command_id(w.node_id)].data,
+                2 * command_slot(w.node_id),
+                1.0 / (self._A_per_raw * w.torque_constant),  # type: ignore[operator]
+            )
+            for w in wheels
+        ]
+        self._torque_constant = [float(w.torque_constant) for w in wheels]  # type: ignore[arg-type]
+        self._index = {feedback_id(w.node_id): i for i, w in enumerate(wheels)}
+        n = len(wheels)
+        self._count = [0] * n
+        self._prev_raw = [-1] * n
+        self._prev_rpm = [0] * n
+        self._prev_t = [math.nan] * n
+
+    def reset(self) -> None:
+        n = self.n_wheels
+        self._count = [0] * n
+        self._prev_raw = [-1] * n
+        self._prev_rpm = [0] * n
+        self._prev_t = [math.nan] * n
+
+    def torque_messages(self, torques_motor_Nm: Sequence[float]) -> list[can.Message]:
+        lim = self._raw_limit
+        pack = _I16.pack_into
+        slots = self._slots
+        assert len(torques_motor_Nm) >= len(slots)
+        for i in range(len(slots)):
+            data, offset, raw_per_Nm = slots[i]
+            t = torques_motor_Nm[i]
+            if math.isfinite(t):
+                x = t * raw_per_Nm
+                raw = lim if x >= lim else (-lim if x <= -lim else round(x))
+            else:
+                raw = 0
+            pack(data, offset, raw)
+        return self._tx
+
+    def decode(self, msg: can.Message, out: WheelFeedback) -> int:
+        if msg.is_extended_id or msg.is_remote_frame or msg.is_error_frame or msg.is_fd:
+            return REJECT_FRAME_TYPE
+        arb = msg.arbitration_id
+        i = self._index.get(arb)
+        if i is None:
+            if FEEDBACK_ID_BASE + MIN_ESC_ID <= arb <= FEEDBACK_ID_BASE + MAX_ESC_ID:
+                return REJECT_NODE
+            return REJECT_UNKNOWN_ID
+        data = msg.data
+        if msg.dlc != 8 or len(data) != 8:
+            return REJECT_DLC
+        raw, rpm, current, temperature = _FEEDBACK_U8.unpack_from(data)
+        if raw >= ANGLE_COUNTS:
+            return REJECT_VALUE
+        t = msg.timestamp
+        prev = self._prev_raw[i]
+        if prev < 0:
+            self._count[i] = raw
+        else:
+            d = raw - prev  # shortest way round: (−4096, 4096]
+            if d > ANGLE_COUNTS // 2:
+                d -= ANGLE_COUNTS
+            elif d <= -ANGLE_COUNTS // 2:
+                d += ANGLE_COUNTS
+            dt = t - self._prev_t[i]
+            if 0.0 < dt < _SPEED_AIDED_MAX_GAP_S:
+                # whole turns missed during a gap: the mean reported speed says how far the rotor went
+                expected = (rpm + self._prev_rpm[i]) * (ANGLE_COUNTS / 120.0) * dt
+                d += ANGLE_COUNTS * round((expected - d) / ANGLE_COUNTS)
+            self._count[i] += d
+        self._prev_raw[i] = raw
+        self._prev_rpm[i] = rpm
+        self._prev_t[i] = t
+        out.motor_pos[i] = self._count[i] * _RAD_PER_COUNT
+        out.motor_vel[i] = rpm * _RAD_S_PER_RPM
+        out.motor_torque[i] = current * self._A_per_raw * self._torque_constant[i]
+        out.temperature[i] = temperature
+        out.stamp[i] = t
+        out.fresh[i] = True
+        out.motion_count[i] += 1
+        return i
+
+    def startup_messages(self) -> list[can.Message]:
+        """A zero-current command (the C620 needs no set-up: it applies the first command it gets)."""
+        return self.stop_messages()
+
+    def stop_messages(self) -> list[can.Message]:
+        """A zero-current command frame per command id in use."""
+        self._require_configured()
+        return [can.Message(arbitration_id=m.arbitration_id, is_extended_id=False, data=bytes(8)) for m in self._tx]
+
+    def feedback_ids(self) -> tuple[int, ...]:
+        return tuple(self._index)
+
+    def cycle_frames(self) -> tuple[tuple[int, ...], tuple[int, ...]]:
+        return (8,) * len(self._tx), (8,) * self.n_wheels

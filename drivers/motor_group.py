@@ -1,0 +1,259 @@
+"""Three wheel drives on one bus: send three torques, collect three feedbacks per cycle.
+
+The group knows the wheels' gear ratios and directions and nothing of the protocol but its interface
+(:class:`~drivers.protocol.MotorProtocol`): it never branches on the protocol's name.
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Callable, Sequence
+from types import TracebackType
+
+import can
+import numpy as np
+from can.bus import BusABC
+
+from drivers.protocol import REJECT_REASONS, MotorProtocol
+from drivers.wheel import WheelConfig, WheelFeedback
+
+
+def bus_filters_in_kernel(bus: can.BusABC) -> bool:
+    """True if ``bus.set_filters`` reaches the kernel or hardware (python-can otherwise filters in software)."""
+    return type(bus)._apply_filters is not BusABC._apply_filters
+
+
+class MotorGroup:
+    """The robot's wheel drives as one device.
+
+    Parameters
+    ----------
+    bus : can.BusABC
+        An open bus (the group does not close it).
+    protocol : MotorProtocol
+        Not yet configured; the group configures it with ``wheels``.
+    wheels : sequence of WheelConfig
+        One per wheel, in wheel order.
+    clock : callable
+        Monotonic seconds; ``collect`` deadlines and ``feedback.rx_time`` are on this clock.
+    kernel_filters : bool or None
+        Install the protocol's feedback-id filters with ``bus.set_filters``. ``None``: only where the bus
+        filters in the kernel/hardware (socketcan), so that on other buses foreign frames still reach the
+        decoder and are counted as rejected instead of vanishing in python-can's software filter.
+    send_timeout : float
+        Passed to ``bus.send`` in the cycle [s]; a frame that cannot be queued in time is counted as dropped.
+    max_drain : int
+        Once every wheel is fresh, ``collect`` reads at most this many further frames already queued.
+
+    Attributes
+    ----------
+    feedback : WheelFeedback
+        Latest measurements (preallocated; read ``feedback.angle``, ``feedback.speed``, …).
+    tx, rx, rejected, dropped : int
+        Frames sent, received, rejected by the decoder, and not sent (send failed).
+    reject_counts : list of int
+        Rejected frames per reason, indexed by ``-code`` (see :data:`drivers.protocol.REJECT_REASONS`).
+    """
+
+    def __init__(
+        self,
+        bus: can.BusABC,
+        protocol: MotorProtocol,
+        wheels: Sequence[WheelConfig],
+        *,
+        clock: Callable[[], float] = time.monotonic,
+        kernel_filters: bool | None = None,
+        send_timeout: float = 0.0,
+        max_drain: int = 64,
+    ) -> None:
+        protocol.configure(wheels)
+        self.bus = bus
+        self.protocol = protocol
+        self.wheels: tuple[WheelConfig, ...] = protocol.wheels
+        n = len(self.wheels)
+        self.feedback = WheelFeedback(n)
+        self._clock = clock
+        self._send_timeout = send_timeout
+        self._max_drain = max_drain
+        self._torque_scale = [w.torque_scale for w in self.wheels]
+        self._speed_scale = [w.speed_scale for w in self.wheels]
+        self._inv_torque_scale = [1.0 / s for s in self._torque_scale]
+        self._tau_motor = [0.0] * n
+        self._seen_count = [0] * n
+        self._seen = [False] * n
+        #: when set, every frame sent gets this timestamp (a lockstep HIL stamps its simulated time)
+        self.tx_timestamp: float | None = None
+        self.tx = 0
+        self.rx = 0
+        self.rejected = 0
+        self.dropped = 0
+        self.reject_counts = [0] * len(REJECT_REASONS)
+        if kernel_filters is None:
+            kernel_filters = bus_filters_in_kernel(bus)
+        self.kernel_filters = bool(kernel_filters)
+        if self.kernel_filters:
+            bus.set_filters(protocol.can_filters())
+
+    # ---- context manager: always stop ------------------------------------------------------------
+
+    def __enter__(self) -> MotorGroup:
+        return self
+
+    def __exit__(
+        self, exc_type: type[BaseException] | None, exc: BaseException | None, tb: TracebackType | None
+    ) -> None:
+        self.stop()
+
+    # ---- convenience views -----------------------------------------------------------------------
+
+    @property
+    def n_wheels(self) -> int:
+        return len(self.wheels)
+
+    @property
+    def angle(self) -> np.ndarray:
+        """Wheel angles [rad] (the feedback array itself)."""
+        return self.feedback.angle
+
+    @property
+    def speed(self) -> np.ndarray:
+        """Wheel speeds [rad/s] (the feedback array itself)."""
+        return self.feedback.speed
+
+    # ---- the cycle -------------------------------------------------------------------------------
+
+    def send_torques(self, tau_wheel: Sequence[float]) -> int:
+        """Command wheel torques [N·m]; returns the number of frames sent (failures counted as dropped)."""
+        tm = self._tau_motor
+        inv = self._inv_torque_scale
+        for i in range(len(tm)):
+            tm[i] = tau_wheel[i] * inv[i]
+        send = self.bus.send
+        timeout = self._send_timeout
+        sent = 0
+        ts = self.tx_timestamp
+        for msg in self.protocol.torque_messages(tm):
+            if ts is not None:
+                msg.timestamp = ts
+            try:
+                send(msg, timeout)
+                sent += 1
+            except can.CanError:
+                self.dropped += 1
+        self.tx += sent
+        return sent
+
+    def handle(self, msg: can.Message) -> int:
+        """Decode one received frame; returns the wheel index or a negative reject code."""
+        self.rx += 1
+        fb = self.feedback
+        i = self.protocol.decode(msg, fb)
+        if i < 0:
+            self.rejected += 1
+            self.reject_counts[-i] += 1
+            return i
+        count = fb.motion_count[i]
+        if count != self._seen_count[i]:  # a motion frame (not a status frame): convert to the wheel side
+            self._seen_count[i] = count
+            s = self._speed_scale[i]
+            fb.angle[i] = fb.motor_pos[i] * s
+            fb.speed[i] = fb.motor_vel[i] * s
+            fb.torque[i] = fb.motor_torque[i] * self._torque_scale[i]
+            fb.rx_time[i] = self._clock()
+        return i
+
+    def poll(self, timeout: float | None) -> int | None:
+        """Read and decode at most one frame; None if none arrived within ``timeout`` [s]."""
+        msg = self.bus.recv(timeout)
+        if msg is None:
+            return None
+        return self.handle(msg)
+
+    def collect(self, deadline: float) -> bool:
+        """Read frames until every wheel has fresh motion feedback or ``clock() >= deadline``.
+
+        Clears ``feedback.fresh`` first. Once all wheels are fresh, frames already queued are read too (up
+        to ``max_drain``) so that the latest values win and no backlog builds up.
+
+        Returns
+        -------
+        bool
+            True if every wheel got fresh feedback.
+        """
+        fb = self.feedback
+        fb.fresh.fill(False)
+        seen = self._seen
+        for i in range(len(seen)):
+            seen[i] = False
+        missing = len(seen)
+        recv = self.bus.recv
+        clock = self._clock
+        drained = 0
+        while True:
+            if missing:
+                timeout = deadline - clock()
+                if timeout < 0.0:
+                    timeout = 0.0
+            else:
+                if drained >= self._max_drain:
+                    break
+                drained += 1
+                timeout = 0.0
+            msg = recv(timeout)
+            if msg is None:
+                if not missing or timeout == 0.0:
+                    break
+                continue
+            i = self.handle(msg)
+            if i >= 0 and not seen[i] and fb.fresh[i]:
+                seen[i] = True
+                missing -= 1
+        return missing == 0
+
+    # ---- set-up and shutdown ---------------------------------------------------------------------
+
+    def ready(self) -> bool:
+        """Every drive reports that it applies torque commands (ODrive: closed loop, no error)."""
+        fb = self.feedback
+        ready = self.protocol.wheel_ready
+        return all(ready(fb, i) for i in range(self.n_wheels))
+
+    def startup(self, timeout: float | None = None) -> bool:
+        """Send the protocol's start-up frames; with ``timeout`` [s], then read feedback until :meth:`ready`.
+
+        Returns :meth:`ready` (without ``timeout``: as known from frames read so far).
+        """
+        for msg in self.protocol.startup_messages():
+            self._send_reliably(msg)
+        if timeout is not None:
+            end = self._clock() + timeout
+            while not self.ready():
+                left = end - self._clock()
+                if left <= 0.0:
+                    break
+                self.poll(min(left, 0.01))
+        return self.ready()
+
+    def stop(self) -> None:
+        """Zero the torques and disable the drives (protocol's stop frames); safe to call repeatedly."""
+        for msg in self.protocol.stop_messages():
+            self._send_reliably(msg)
+
+    def reset_counters(self) -> None:
+        self.tx = self.rx = self.rejected = self.dropped = 0
+        for i in range(len(self.reject_counts)):
+            self.reject_counts[i] = 0
+
+    def _send_reliably(self, msg: can.Message, timeout: float = 0.1) -> bool:
+        """Send outside the cycle, retrying a full transmit queue for up to ``timeout`` [s]."""
+        end = self._clock() + timeout
+        while True:
+            try:
+                self.bus.send(msg, 0.01)
+                self.tx += 1
+                return True
+            except can.CanError:
+                if self._clock() >= end:
+                    self.dropped += 1
+                    return False
+                time.sleep(0.001)

@@ -1,0 +1,353 @@
+"""ODrive CANSimple (firmware 0.5.x, the public ``odrive-cansimple.dbc`` VERSION 0.5.6).
+
+Arbitration id = node_id << 5 | cmd (11-bit standard ids), payloads little-endian. The frames used:
+
+=====================  =====  ===  =====================================================================
+frame                  cmd    DLC  payload
+=====================  =====  ===  =====================================================================
+Heartbeat              0x001  8    axis_error u32, axis_state u8, motor / encoder / controller error flags
+                                   (bit 0 of bytes 5, 6, 7), trajectory_done (bit 7 of byte 7)
+Set_Axis_State         0x007  8    requested state u32
+Get_Encoder_Estimates  0x009  8    pos float32 [rev], vel float32 [rev/s] (motor shaft)
+Set_Controller_Mode    0x00B  8    control_mode u32, input_mode u32
+Set_Input_Torque       0x00E  8    torque float32 [N·m] (motor shaft)
+Clear_Errors           0x018  0    —
+=====================  =====  ===  =====================================================================
+
+The plain functions below are the codec (``struct.Struct`` objects compiled once); ``cantools`` with the
+DBC is the oracle in the tests, never used here. :class:`ODriveProtocol` is the :class:`MotorProtocol`.
+"""
+
+from __future__ import annotations
+
+import math
+import struct
+from collections.abc import Sequence
+from enum import IntEnum, IntFlag
+
+import can
+
+from drivers.protocol import (
+    REJECT_DLC,
+    REJECT_FRAME_TYPE,
+    REJECT_NODE,
+    REJECT_UNKNOWN_ID,
+    REJECT_VALUE,
+    MotorProtocol,
+    ProtocolConfigError,
+)
+from drivers.wheel import WheelConfig, WheelFeedback
+
+# --------------------------------------------------------------------------------------------------
+# Ids and enumerations (values from the DBC's VAL_ tables)
+# --------------------------------------------------------------------------------------------------
+
+NUM_CMD_ID_BITS = 5
+CMD_MASK = (1 << NUM_CMD_ID_BITS) - 1
+MAX_NODE_ID = 0x3F
+
+HEARTBEAT = 0x001
+SET_AXIS_STATE = 0x007
+GET_ENCODER_ESTIMATES = 0x009
+SET_CONTROLLER_MODE = 0x00B
+SET_INPUT_TORQUE = 0x00E
+CLEAR_ERRORS = 0x018
+
+#: The frame size of each command we use (the DBC's message length).
+FRAME_LENGTH = {
+    HEARTBEAT: 8,
+    SET_AXIS_STATE: 8,
+    GET_ENCODER_ESTIMATES: 8,
+    SET_CONTROLLER_MODE: 8,
+    SET_INPUT_TORQUE: 8,
+    CLEAR_ERRORS: 0,
+}
+
+
+class AxisState(IntEnum):
+    UNDEFINED = 0
+    IDLE = 1
+    STARTUP_SEQUENCE = 2
+    FULL_CALIBRATION_SEQUENCE = 3
+    MOTOR_CALIBRATION = 4
+    ENCODER_INDEX_SEARCH = 6
+    ENCODER_OFFSET_CALIBRATION = 7
+    CLOSED_LOOP_CONTROL = 8
+    LOCKIN_SPIN = 9
+    ENCODER_DIR_FIND = 10
+    HOMING = 11
+    ENCODER_HALL_POLARITY_CALIBRATION = 12
+    ENCODER_HALL_PHASE_CALIBRATION = 13
+
+
+class ControlMode(IntEnum):
+    VOLTAGE_CONTROL = 0
+    TORQUE_CONTROL = 1
+    VELOCITY_CONTROL = 2
+    POSITION_CONTROL = 3
+
+
+class InputMode(IntEnum):
+    INACTIVE = 0
+    PASSTHROUGH = 1
+    VEL_RAMP = 2
+    POS_FILTER = 3
+    MIX_CHANNELS = 4
+    TRAP_TRAJ = 5
+    TORQUE_RAMP = 6
+    MIRROR = 7
+    TUNING = 8
+
+
+class AxisError(IntFlag):
+    NONE = 0
+    INVALID_STATE = 0x1
+    MOTOR_FAILED = 0x40
+    SENSORLESS_ESTIMATOR_FAILED = 0x80
+    ENCODER_FAILED = 0x100
+    CONTROLLER_FAILED = 0x200
+    WATCHDOG_TIMER_EXPIRED = 0x800
+    MIN_ENDSTOP_PRESSED = 0x1000
+    MAX_ENDSTOP_PRESSED = 0x2000
+    ESTOP_REQUESTED = 0x4000
+    HOMING_WITHOUT_ENDSTOP = 0x20000
+    OVER_TEMP = 0x40000
+    UNKNOWN_POSITION = 0x80000
+
+
+# plain ints for the hot paths
+_CLOSED_LOOP = int(AxisState.CLOSED_LOOP_CONTROL)
+_TAU = 2.0 * math.pi
+#: Largest finite float32: bigger magnitudes cannot be packed as "f".
+FLOAT32_MAX = 3.4028234663852886e38
+
+# --------------------------------------------------------------------------------------------------
+# Codec
+# --------------------------------------------------------------------------------------------------
+
+_FLOAT_PAD = struct.Struct("<f4x")  # Set_Input_Torque
+_U32_PAD = struct.Struct("<I4x")  # Set_Axis_State
+_U32_U32 = struct.Struct("<II")  # Set_Controller_Mode
+_FLOAT_FLOAT = struct.Struct("<ff")  # Get_Encoder_Estimates
+_HEARTBEAT = struct.Struct("<IBBBB")  # axis_error, axis_state, motor flag, encoder flag, ctrl flag | traj<<7
+
+
+def arbitration_id(node_id: int, cmd: int) -> int:
+    """CANSimple id: node_id << 5 | cmd."""
+    assert 0 <= node_id <= MAX_NODE_ID and 0 <= cmd <= CMD_MASK
+    return node_id << NUM_CMD_ID_BITS | cmd
+
+
+def split_id(arb_id: int) -> tuple[int, int]:
+    """(node_id, cmd) of a CANSimple id."""
+    return arb_id >> NUM_CMD_ID_BITS, arb_id & CMD_MASK
+
+
+def pack_input_torque(buf: bytearray, torque_Nm: float) -> None:
+    """Write Set_Input_Torque into an 8-byte ``buf`` (torque must fit a float32)."""
+    _FLOAT_PAD.pack_into(buf, 0, torque_Nm)
+
+
+def encode_input_torque(torque_Nm: float) -> bytes:
+    return _FLOAT_PAD.pack(torque_Nm)
+
+
+def decode_input_torque(data: bytes | bytearray) -> float:
+    return _FLOAT_PAD.unpack_from(data)[0]
+
+
+def pack_encoder_estimates(buf: bytearray, pos_rev: float, vel_rev_s: float) -> None:
+    _FLOAT_FLOAT.pack_into(buf, 0, pos_rev, vel_rev_s)
+
+
+def encode_encoder_estimates(pos_rev: float, vel_rev_s: float) -> bytes:
+    return _FLOAT_FLOAT.pack(pos_rev, vel_rev_s)
+
+
+def decode_encoder_estimates(data: bytes | bytearray) -> tuple[float, float]:
+    """(pos [rev], vel [rev/s]) of a Get_Encoder_Estimates payload."""
+    return _FLOAT_FLOAT.unpack_from(data)
+
+
+def pack_heartbeat(
+    buf: bytearray,
+    axis_error: int,
+    axis_state: int,
+    motor_error_flag: int = 0,
+    encoder_error_flag: int = 0,
+    controller_error_flag: int = 0,
+    trajectory_done: int = 0,
+) -> None:
+    _HEARTBEAT.pack_into(
+        buf,
+        0,
+        axis_error,
+        axis_state,
+        motor_error_flag & 1,
+        encoder_error_flag & 1,
+        (controller_error_flag & 1) | (trajectory_done & 1) << 7,
+    )
+
+
+def encode_heartbeat(
+    axis_error: int,
+    axis_state: int,
+    motor_error_flag: int = 0,
+    encoder_error_flag: int = 0,
+    controller_error_flag: int = 0,
+    trajectory_done: int = 0,
+) -> bytes:
+    buf = bytearray(8)
+    pack_heartbeat(
+        buf, axis_error, axis_state, motor_error_flag, encoder_error_flag, controller_error_flag, trajectory_done
+    )
+    return bytes(buf)
+
+
+def decode_heartbeat(data: bytes | bytearray) -> tuple[int, int, int, int, int, int]:
+    """(axis_error, axis_state, motor_error_flag, encoder_error_flag, controller_error_flag, trajectory_done)."""
+    err, state, motor, encoder, last = _HEARTBEAT.unpack_from(data)
+    return err, state, motor & 1, encoder & 1, last & 1, last >> 7
+
+
+def encode_set_axis_state(state: int) -> bytes:
+    return _U32_PAD.pack(state)
+
+
+def decode_set_axis_state(data: bytes | bytearray) -> int:
+    return _U32_PAD.unpack_from(data)[0]
+
+
+def encode_set_controller_mode(control_mode: int, input_mode: int) -> bytes:
+    return _U32_U32.pack(control_mode, input_mode)
+
+
+def decode_set_controller_mode(data: bytes | bytearray) -> tuple[int, int]:
+    """(control_mode, input_mode)."""
+    return _U32_U32.unpack_from(data)
+
+
+def message(node_id: int, cmd: int, data: bytes | bytearray = b"") -> can.Message:
+    """A new standard data frame to ``node_id`` (for set-up frames; the cycle reuses its own)."""
+    return can.Message(arbitration_id=arbitration_id(node_id, cmd), is_extended_id=False, data=data)
+
+
+# --------------------------------------------------------------------------------------------------
+# The protocol
+# --------------------------------------------------------------------------------------------------
+
+
+class ODriveProtocol(MotorProtocol):
+    """Three ODrive axes in torque control over CANSimple.
+
+    Parameters
+    ----------
+    torque_limit_Nm : float
+        Commands are clamped to ±this [N·m at the motor]; the ODrive applies its own limits as well.
+    """
+
+    name = "odrive"
+
+    def __init__(self, torque_limit_Nm: float = math.inf) -> None:
+        super().__init__()
+        if not torque_limit_Nm > 0.0:
+            raise ProtocolConfigError(f"odrive: torque_limit_Nm must be > 0, got {torque_limit_Nm!r}")
+        self._limit = min(float(torque_limit_Nm), FLOAT32_MAX)
+        self._tx: list[can.Message] = []
+        self._tx_data: list[bytearray] = []
+        self._encoder_index: dict[int, int] = {}
+        self._heartbeat_index: dict[int, int] = {}
+
+    def _configure(self, wheels: tuple[WheelConfig, ...]) -> None:
+        for w in wheels:
+            if w.node_id > MAX_NODE_ID:
+                raise ProtocolConfigError(f"odrive: node_id must be 0..{MAX_NODE_ID}, got {w.node_id}")
+        self._tx = [message(w.node_id, SET_INPUT_TORQUE, bytearray(8)) for w in wheels]
+        self._tx_data = [m.data for m in self._tx]
+        self._encoder_index = {arbitration_id(w.node_id, GET_ENCODER_ESTIMATES): i for i, w in enumerate(wheels)}
+        self._heartbeat_index = {arbitration_id(w.node_id, HEARTBEAT): i for i, w in enumerate(wheels)}
+
+    def torque_messages(self, torques_motor_Nm: Sequence[float]) -> list[can.Message]:
+        data = self._tx_data
+        assert len(torques_motor_Nm) >= len(data)
+        lim = self._limit
+        pack = _FLOAT_PAD.pack_into
+        for i in range(len(data)):
+            t = torques_motor_Nm[i]
+            if not math.isfinite(t):
+                t = 0.0
+            elif t > lim:
+                t = lim
+            elif t < -lim:
+                t = -lim
+            pack(data[i], 0, t)
+        return self._tx
+
+    def decode(self, msg: can.Message, out: WheelFeedback) -> int:
+        if msg.is_extended_id or msg.is_remote_frame or msg.is_error_frame or msg.is_fd:
+            return REJECT_FRAME_TYPE
+        arb = msg.arbitration_id
+        data = msg.data
+        i = self._encoder_index.get(arb)
+        if i is not None:
+            if msg.dlc != 8 or len(data) != 8:
+                return REJECT_DLC
+            pos, vel = _FLOAT_FLOAT.unpack_from(data)
+            if not (math.isfinite(pos) and math.isfinite(vel)):
+                return REJECT_VALUE
+            out.motor_pos[i] = pos * _TAU
+            out.motor_vel[i] = vel * _TAU
+            out.stamp[i] = msg.timestamp
+            out.fresh[i] = True
+            out.motion_count[i] += 1
+            return i
+        i = self._heartbeat_index.get(arb)
+        if i is not None:
+            if msg.dlc != 8 or len(data) != 8:
+                return REJECT_DLC
+            err, state, _m, _e, _c = _HEARTBEAT.unpack_from(data)
+            out.axis_error[i] = err
+            out.axis_state[i] = state
+            out.status_stamp[i] = msg.timestamp
+            return i
+        cmd = arb & CMD_MASK
+        if cmd == HEARTBEAT or cmd == GET_ENCODER_ESTIMATES:
+            return REJECT_NODE
+        return REJECT_UNKNOWN_ID
+
+    def startup_messages(self) -> list[can.Message]:
+        """Per axis: Clear_Errors, Set_Controller_Mode (torque, passthrough), zero torque, closed loop."""
+        self._require_configured()
+        ids = [w.node_id for w in self._wheels]
+        return (
+            [message(n, CLEAR_ERRORS) for n in ids]
+            + [
+                message(
+                    n,
+                    SET_CONTROLLER_MODE,
+                    encode_set_controller_mode(ControlMode.TORQUE_CONTROL, InputMode.PASSTHROUGH),
+                )
+                for n in ids
+            ]
+            + [message(n, SET_INPUT_TORQUE, encode_input_torque(0.0)) for n in ids]
+            + [message(n, SET_AXIS_STATE, encode_set_axis_state(AxisState.CLOSED_LOOP_CONTROL)) for n in ids]
+        )
+
+    def stop_messages(self) -> list[can.Message]:
+        """Per axis: zero torque, then axis state IDLE (power stage off)."""
+        self._require_configured()
+        ids = [w.node_id for w in self._wheels]
+        return [message(n, SET_INPUT_TORQUE, encode_input_torque(0.0)) for n in ids] + [
+            message(n, SET_AXIS_STATE, encode_set_axis_state(AxisState.IDLE)) for n in ids
+        ]
+
+    def feedback_ids(self) -> tuple[int, ...]:
+        return tuple(self._encoder_index) + tuple(self._heartbeat_index)
+
+    def cycle_frames(self) -> tuple[tuple[int, ...], tuple[int, ...]]:
+        n = self.n_wheels
+        return (FRAME_LENGTH[SET_INPUT_TORQUE],) * n, (FRAME_LENGTH[GET_ENCODER_ESTIMATES],) * n
+
+    def wheel_ready(self, fb: WheelFeedback, i: int) -> bool:
+        """The last heartbeat says CLOSED_LOOP_CONTROL with no axis error."""
+        return bool(fb.axis_state[i] == _CLOSED_LOOP and fb.axis_error[i] == 0)

@@ -1,0 +1,230 @@
+"""One small interface for motor-driver protocols, and the registry that names them.
+
+Modelled on python-can: :class:`MotorProtocol` is the ``BusABC`` of motor drivers (a protocol implements a
+few hooks, the motor group does the rest), and :data:`PROTOCOLS` is its ``BACKENDS``: adding a protocol is
+one module in ``drivers/`` and one line here. Nothing outside this module branches on a protocol's name.
+
+Units at this interface are the motor's own (N·m, rad, rad/s at the motor shaft); gear ratio and direction
+are applied by :class:`~drivers.motor_group.MotorGroup`.
+"""
+
+from __future__ import annotations
+
+import importlib
+from abc import ABC, abstractmethod
+from collections.abc import Sequence
+from typing import ClassVar
+
+import can
+
+from drivers.wheel import WheelConfig, WheelFeedback
+
+# --------------------------------------------------------------------------------------------------
+# decode() results: >= 0 is the wheel index of an accepted frame, < 0 a reason for rejecting it
+# --------------------------------------------------------------------------------------------------
+
+#: An id this protocol does not decode (another device's frame, a command echoed by a second host).
+REJECT_UNKNOWN_ID = -1
+#: A feedback frame of this protocol from a node id that is not configured (wiring or id mistake).
+REJECT_NODE = -2
+#: The DLC (or payload length) differs from the protocol's.
+REJECT_DLC = -3
+#: A field is out of its range or a float is NaN/Inf.
+REJECT_VALUE = -4
+#: Extended-id, remote, error or CAN FD frame where the protocol uses classical standard data frames.
+REJECT_FRAME_TYPE = -5
+
+#: Human-readable reason per reject code, indexed by ``-code``.
+REJECT_REASONS: tuple[str, ...] = (
+    "",
+    "unknown id",
+    "unconfigured node id",
+    "wrong DLC",
+    "value out of range or not finite",
+    "wrong frame type",
+)
+
+
+class ProtocolConfigError(ValueError):
+    """A protocol was asked for by a wrong name or configured with wheels it cannot drive."""
+
+
+# --------------------------------------------------------------------------------------------------
+# Bus load
+# --------------------------------------------------------------------------------------------------
+
+
+def frame_bits(dlc: int, extended: bool = False, worst_case: bool = True) -> int:
+    """Bits on the wire of one classical CAN data frame, including the 3-bit interframe space.
+
+    Parameters
+    ----------
+    dlc : int
+        Data bytes, 0..8.
+    extended : bool
+        29-bit identifier.
+    worst_case : bool
+        Add the worst-case stuff bits, ⌊(g + 8·dlc − 1) / 4⌋ with g = 34 (standard) or 54 (extended) bits
+        exposed to stuffing (Davis et al., "CAN schedulability analysis: refuted, revisited and revised",
+        2007). Without stuffing an 8-byte standard frame is 111 bits, with worst-case stuffing 135.
+    """
+    if not 0 <= dlc <= 8:
+        raise ValueError(f"a classical CAN frame carries 0..8 bytes, got dlc={dlc}")
+    overhead, stuffed = (67, 54) if extended else (47, 34)
+    bits = overhead + 8 * dlc
+    if worst_case:
+        bits += (stuffed + 8 * dlc - 1) // 4
+    return bits
+
+
+def bus_load(bits_per_cycle: int, rate_hz: float, bitrate: float) -> float:
+    """Fraction of the bus used by ``bits_per_cycle`` repeated at ``rate_hz`` on a ``bitrate`` bit/s bus."""
+    if bitrate <= 0.0:
+        raise ValueError(f"bitrate must be > 0 bit/s, got {bitrate}")
+    return bits_per_cycle * rate_hz / bitrate
+
+
+# --------------------------------------------------------------------------------------------------
+# The interface
+# --------------------------------------------------------------------------------------------------
+
+
+class MotorProtocol(ABC):
+    """Encode wheel-drive torques into frames, decode feedback frames, name the frames to expect.
+
+    Lifecycle: construct (protocol options), :meth:`configure` once with the wheels (allocates the
+    messages and lookup tables), then per cycle :meth:`torque_messages` and :meth:`decode`, which allocate
+    nothing of their own and never raise on bus input.
+    """
+
+    #: Registry name, as in :data:`PROTOCOLS` and the config's ``protocol:`` key.
+    name: ClassVar[str] = ""
+
+    def __init__(self) -> None:
+        self._wheels: tuple[WheelConfig, ...] = ()
+
+    # ---- configuration ---------------------------------------------------------------------------
+
+    def configure(self, wheels: Sequence[WheelConfig]) -> None:
+        """Set the drives (one per wheel, in wheel order) and preallocate everything the cycle uses.
+
+        Raises
+        ------
+        ProtocolConfigError
+            No wheels, duplicate node ids, or node ids / parameters the protocol cannot address.
+        """
+        wheels = tuple(wheels)
+        if not wheels:
+            raise ProtocolConfigError(f"{self.name}: at least one wheel is needed")
+        ids = [w.node_id for w in wheels]
+        if len(set(ids)) != len(ids):
+            raise ProtocolConfigError(f"{self.name}: node ids must be distinct, got {ids}")
+        self._configure(wheels)
+        self._wheels = wheels
+
+    @abstractmethod
+    def _configure(self, wheels: tuple[WheelConfig, ...]) -> None:
+        """Validate protocol-specific limits of ``wheels`` and preallocate messages and tables."""
+
+    @property
+    def wheels(self) -> tuple[WheelConfig, ...]:
+        """The configured drives, in wheel order (empty before :meth:`configure`)."""
+        return self._wheels
+
+    @property
+    def n_wheels(self) -> int:
+        return len(self._wheels)
+
+    def reset(self) -> None:  # noqa: B027 - optional hook, most protocols keep no decoding state
+        """Forget decoding state carried between frames (e.g. multi-turn angle unwrapping)."""
+
+    # ---- the cycle -------------------------------------------------------------------------------
+
+    @abstractmethod
+    def torque_messages(self, torques_motor_Nm: Sequence[float]) -> list[can.Message]:
+        """Frames commanding ``torques_motor_Nm`` (motor shaft, wheel order).
+
+        Returns the same preallocated list of the same :class:`can.Message` objects on every call, their
+        data rewritten in place; valid until the next call. A non-finite torque is sent as zero.
+        """
+
+    @abstractmethod
+    def decode(self, msg: can.Message, out: WheelFeedback) -> int:
+        """Decode one received frame into ``out`` (motor-side fields, ``stamp``, ``fresh``, status).
+
+        Returns
+        -------
+        int
+            The wheel index (>= 0) whose record was updated, or a negative ``REJECT_*`` code. Never raises,
+            whatever the id, DLC or payload.
+        """
+
+    # ---- set-up, shutdown, bookkeeping ------------------------------------------------------------
+
+    @abstractmethod
+    def startup_messages(self) -> list[can.Message]:
+        """Frames that bring every drive from power-on to accepting torque commands."""
+
+    @abstractmethod
+    def stop_messages(self) -> list[can.Message]:
+        """Frames that zero the torque and, where the driver has one, disable the power stage."""
+
+    @abstractmethod
+    def feedback_ids(self) -> tuple[int, ...]:
+        """Standard arbitration ids the drives send (for kernel filters)."""
+
+    @abstractmethod
+    def cycle_frames(self) -> tuple[tuple[int, ...], tuple[int, ...]]:
+        """DLCs of the frames sent and of the feedback frames expected per control cycle."""
+
+    def wheel_ready(self, fb: WheelFeedback, i: int) -> bool:
+        """True if wheel ``i`` reports that it applies torque commands (default: it has sent feedback)."""
+        return bool(fb.motion_count[i] > 0)
+
+    def can_filters(self) -> list[dict[str, int | bool]]:
+        """python-can filter list matching exactly :meth:`feedback_ids` (standard frames)."""
+        return [{"can_id": i, "can_mask": 0x7FF, "extended": False} for i in self.feedback_ids()]
+
+    def cycle_bits(self, worst_case: bool = True) -> int:
+        """Bits on the bus per control cycle (commands + feedback), from :meth:`cycle_frames`."""
+        tx, rx = self.cycle_frames()
+        return sum(frame_bits(d, worst_case=worst_case) for d in tx + rx)
+
+    def _require_configured(self) -> None:
+        if not self._wheels:
+            raise RuntimeError(f"{self.name}: call configure(wheels) first")
+
+
+# --------------------------------------------------------------------------------------------------
+# Registry
+# --------------------------------------------------------------------------------------------------
+
+#: Protocol name -> (module, class), as python-can's ``BACKENDS``.
+PROTOCOLS: dict[str, tuple[str, str]] = {
+    "odrive": ("drivers.odrive", "ODriveProtocol"),
+    "dji": ("drivers.dji", "DJIProtocol"),
+}
+
+
+def protocol_class(name: str) -> type[MotorProtocol]:
+    """The :class:`MotorProtocol` subclass registered as ``name``.
+
+    Raises
+    ------
+    ProtocolConfigError
+        ``name`` is not in :data:`PROTOCOLS`.
+    """
+    try:
+        module_name, class_name = PROTOCOLS[name]
+    except (KeyError, TypeError):
+        raise ProtocolConfigError(
+            f"unknown motor protocol {name!r}; choose one of: {', '.join(sorted(PROTOCOLS))}"
+        ) from None
+    cls = getattr(importlib.import_module(module_name), class_name)
+    assert issubclass(cls, MotorProtocol)
+    return cls
+
+
+def get_protocol(name: str, **options: object) -> MotorProtocol:
+    """A new, not yet configured protocol ``name`` built with its ``options`` (see each class)."""
+    return protocol_class(name)(**options)

@@ -1,0 +1,560 @@
+"""Safety supervisor: the second line of defence around the controller (issue #4).
+
+The controller promises that states and torques stay in bounds (CONTROL.md §2–3); the supervisor makes sure
+the robot never relies on that promise alone. It
+
+* checks, once per control cycle, the conditions under which the loop can no longer control safely: stale
+  feedback, a driver error, a controller breach (BLF barrier |z| ≥ kb, or a non-finite value), a state
+  constraint |x1| < kc1, |x2| < kc2 about to be crossed, a stop requested by a signal (:meth:`check`);
+* clamps every torque sent into [−tau_min, tau_max], whatever the controller computed (:meth:`clamp`);
+* runs the safe stop: zero torque to every axis, repeated for ``stop_cycles`` cycles (:meth:`stopping_cycle`);
+* reports the outcome for metrics.json (:meth:`summary`).
+
+States::
+
+    starting ──startup_check ok──> running ──trigger / signal / finish──> stopping ──stop_cycles──> stopped
+        └──────startup_check failed──> fault (zero torque is still sent for stop_cycles cycles)
+
+:meth:`check` and :meth:`clamp` are on the hot path: they allocate nothing that outlives the call, log
+nothing and raise nothing. What tripped is recorded as numbers; the text (:attr:`stop_detail`) is built
+only when asked for, outside the loop.
+
+This module imports only :mod:`firmware_py.schema`, so the root config can hold a ``safety:`` section.
+"""
+
+from __future__ import annotations
+
+import math
+import signal
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass
+from typing import Any
+
+from firmware_py.schema import param
+
+__all__ = [
+    "FAULT",
+    "RUNNING",
+    "STARTING",
+    "STOPPED",
+    "STOPPING",
+    "STOP_REASONS",
+    "SafetyConfig",
+    "SafetySupervisor",
+    "install_signal_handlers",
+    "safety_problems",
+]
+
+
+@dataclass(frozen=True)
+class SafetyConfig:
+    """Safety supervisor: when the loop stops, and how (issue #4)."""
+
+    feedback_timeout_s: float = param(
+        0.02, "safe stop when any wheel's last motion feedback is older than this", "s", gt=0, le=10.0
+    )
+    stop_cycles: int = param(5, "control cycles of zero torque sent on a safe stop before the loop ends", "", ge=1,
+                             le=10000)
+    x1_margin: float = param(
+        0.98, "safe stop when |x1| (now or predicted) reaches this fraction of constraints.kc1", "", gt=0, le=1.0
+    )
+    x2_margin: float = param(
+        0.98, "safe stop when |x2| (now or predicted) reaches this fraction of constraints.kc2", "", gt=0, le=1.0
+    )
+    lookahead_s: float = param(
+        0.005,
+        "prediction horizon of 'about to be crossed': |x + ẋ·lookahead| (ẋ1 = x2; ẋ2 finite differences "
+        "low-passed with this time constant); 0 = off",
+        "s",
+        ge=0,
+        le=1.0,
+    )
+    startup_timeout_s: float = param(
+        2.0, "at start-up, wait this long for every drive's heartbeat/feedback and expected axis state", "s", gt=0,
+        le=600.0,
+    )
+    check_heartbeat: bool = param(True, "safe stop when a drive reports an error in its heartbeat (axis_error ≠ 0)")
+
+
+def safety_problems(cfg: SafetyConfig, Ts: float, path: str = "safety") -> list[str]:
+    """Cross-field conditions with the control period ``Ts`` [s], for the root config's feasibility check."""
+    problems = []
+    if cfg.feedback_timeout_s < 2.0 * Ts:
+        problems.append(
+            f"{path}.feedback_timeout_s: {cfg.feedback_timeout_s:g} s must be at least 2 control periods "
+            f"(sim.Ts = {Ts:g} s): feedback arrives once per period"
+        )
+    if cfg.stop_cycles * Ts > 0.5:
+        problems.append(
+            f"{path}.stop_cycles: {cfg.stop_cycles} cycles × sim.Ts = {cfg.stop_cycles * Ts:g} s exceeds 0.5 s "
+            "(a stop on SIGINT/SIGTERM must finish within 1 s)"
+        )
+    return problems
+
+
+# --------------------------------------------------------------------------------------------------
+# States and stop reasons (stable strings: they go into metrics.json)
+# --------------------------------------------------------------------------------------------------
+
+STARTING = "starting"
+RUNNING = "running"
+STOPPING = "stopping"
+STOPPED = "stopped"
+FAULT = "fault"
+
+#: stop_reason codes, each with what it means
+STOP_REASONS: dict[str, str] = {
+    "stale_feedback": "a wheel's motion feedback is older than safety.feedback_timeout_s (or never came)",
+    "driver_error": "a drive reported an error in its heartbeat",
+    "barrier": "the controller reached a barrier |z| ≥ kb",
+    "non_finite": "a non-finite value in the measured state, the controller or the torque",
+    "state_limit": "|x1| or |x2| is about to cross its constraint (margin · kc)",
+    "signal": "SIGINT/SIGTERM (or request_stop) asked for an orderly stop",
+    "startup": "a start-up check failed (missing node, wrong axis state, infeasible config)",
+    "not_started": "check() was called before a successful startup_check()",
+    "completed": "the run reached its end (finish())",
+}
+
+#: stops that are not a failure of the run
+ORDERLY_REASONS = ("signal", "completed")
+
+# trip codes (ints on the hot path; the text is made by stop_detail)
+_T_NONE, _T_STALE, _T_DRIVER, _T_BREACH, _T_NONFINITE_X1, _T_NONFINITE_X2 = 0, 1, 2, 3, 4, 5
+_T_NONFINITE_TAU, _T_X1, _T_X2, _T_REQUEST, _T_NOT_STARTED, _T_STARTUP, _T_FINISH = 6, 7, 8, 9, 10, 11, 12
+
+_AXES = ("x", "y", "θ")
+_INF = math.inf
+
+
+class SafetySupervisor:
+    """The loop's state machine and second line of defence.
+
+    Parameters
+    ----------
+    cfg : SafetyConfig
+        Timeouts, margins, stop length.
+    kc1, kc2 : sequence of 3 floats
+        State constraints |x1| < kc1, |x2| < kc2 (``constraints.kc1``, ``constraints.kc2``).
+    tau_min, tau_max : sequence of floats, one per wheel
+        Torque limits: −tau_min ≤ τ ≤ tau_max (tau_min is a magnitude, as in ``constraints``).
+    node_ids : sequence of int, optional
+        The drives' bus addresses in wheel order, for messages ("wheel 2 (node 2)").
+
+    Attributes
+    ----------
+    state : str
+        ``starting``, ``running``, ``stopping``, ``stopped`` or ``fault``.
+    stop_reason : str or None
+        Stable code (see :data:`STOP_REASONS`) once a stop began.
+    stop_time_s : float
+        Loop time of the cycle that began the stop (NaN before).
+    event_time_s : float
+        Time the triggering condition became true (e.g. last feedback + timeout); NaN before.
+    clamped : int
+        Torque values the clamp had to change (outside the limits or not finite).
+    """
+
+    def __init__(
+        self,
+        cfg: SafetyConfig,
+        kc1: Sequence[float],
+        kc2: Sequence[float],
+        tau_min: Sequence[float],
+        tau_max: Sequence[float],
+        *,
+        node_ids: Sequence[int] | None = None,
+    ) -> None:
+        if len(kc1) != 3 or len(kc2) != 3:
+            raise ValueError(f"kc1 and kc2 must have 3 entries (x, y, θ), got {len(kc1)} and {len(kc2)}")
+        if len(tau_min) != len(tau_max) or not tau_min:
+            raise ValueError(f"tau_min and tau_max need one entry per wheel, got {len(tau_min)} and {len(tau_max)}")
+        for name, vals in (("kc1", kc1), ("kc2", kc2), ("tau_min", tau_min), ("tau_max", tau_max)):
+            for v in vals:
+                if not (math.isfinite(v) and v > 0.0):
+                    raise ValueError(f"{name}: every entry must be a finite number > 0, got {list(vals)}")
+        self.n = len(tau_max)
+        if node_ids is not None and len(node_ids) != self.n:
+            raise ValueError(f"node_ids: expected {self.n} entries (one per wheel), got {len(node_ids)}")
+        self.cfg = cfg
+        self.node_ids: tuple[int, ...] | None = tuple(node_ids) if node_ids is not None else None
+        self.kc1 = tuple(float(v) for v in kc1)
+        self.kc2 = tuple(float(v) for v in kc2)
+        self.tau_lo = tuple(-float(v) for v in tau_min)
+        self.tau_hi = tuple(float(v) for v in tau_max)
+        self._lim1 = tuple(cfg.x1_margin * v for v in self.kc1)
+        self._lim2 = tuple(cfg.x2_margin * v for v in self.kc2)
+        self._timeout = float(cfg.feedback_timeout_s)
+        self._lookahead = float(cfg.lookahead_s)
+        self._check_hb = bool(cfg.check_heartbeat)
+        self._stop_cycles = int(cfg.stop_cycles)
+        self._x2_prev = [0.0, 0.0, 0.0]
+        self._x2_acc = [0.0, 0.0, 0.0]  # low-passed ẋ2 estimate
+        self._t_prev = math.nan
+        self.reset()
+
+    # ---- lifecycle -------------------------------------------------------------------------------
+
+    def reset(self) -> None:
+        """Back to ``starting`` (a new run); keeps the configuration."""
+        self.state = STARTING
+        self.stop_reason: str | None = None
+        self.stop_time_s = math.nan
+        self.event_time_s = math.nan
+        self.clamped = 0
+        self.startup_problems: list[str] = []
+        self._cycles_sent = 0
+        self._request: tuple[str, str] | None = None
+        self._bad_tau = False
+        self._trip = _T_NONE
+        self._trip_index = -1
+        self._trip_value = math.nan
+        self._trip_limit = math.nan
+        self._trip_int = 0
+        self._trip_text = ""
+        self._t_prev = math.nan
+        for i in range(3):
+            self._x2_prev[i] = 0.0
+            self._x2_acc[i] = 0.0
+
+    def startup_check(
+        self, nodes_seen: Sequence[bool], axis_ok: Sequence[bool], config_problems: Sequence[str] = ()
+    ) -> list[str]:
+        """Start-up checks; with no problem the state becomes ``running``, otherwise ``fault``.
+
+        Parameters
+        ----------
+        nodes_seen : sequence of bool, one per wheel
+            The drive was heard on the bus within ``startup_timeout_s`` (heartbeat or feedback).
+        axis_ok : sequence of bool, one per wheel
+            The drive reports the expected state (ODrive: closed-loop control, no axis error).
+        config_problems : sequence of str
+            Feasibility problems of the configuration, passed through.
+
+        Returns
+        -------
+        list of str
+            One human-readable line per problem, naming the wheel and node id; empty if all is well.
+        """
+        problems: list[str] = []
+        if self.state != STARTING:
+            problems.append(f"startup_check: the supervisor is {self.state}, not starting (call reset() first)")
+        if len(nodes_seen) != self.n or len(axis_ok) != self.n:
+            problems.append(
+                f"startup_check: expected {self.n} entries per list (one per wheel), "
+                f"got {len(nodes_seen)} and {len(axis_ok)}"
+            )
+        timeout = self.cfg.startup_timeout_s
+        for i in range(min(self.n, len(nodes_seen))):
+            if not nodes_seen[i]:
+                problems.append(
+                    f"{self._wheel_name(i)}: no heartbeat or feedback within {timeout:g} s "
+                    "(powered? CAN wired and terminated? node id and bit rate configured?)"
+                )
+        for i in range(min(self.n, len(axis_ok))):
+            if i < len(nodes_seen) and nodes_seen[i] and not axis_ok[i]:
+                problems.append(
+                    f"{self._wheel_name(i)}: the drive is not in the expected state for torque control "
+                    "(axis state / error in its heartbeat)"
+                )
+        problems.extend(f"config: {p}" for p in config_problems)
+        if problems:
+            self.startup_problems = problems
+            if self.state == STARTING:
+                self.state = FAULT
+                self._begin_stop(_T_STARTUP, "startup", math.nan, math.nan)
+        else:
+            self.state = RUNNING
+        return problems
+
+    # ---- the cycle -------------------------------------------------------------------------------
+
+    def check(
+        self,
+        t: float,
+        feedback_age_s: Sequence[float],
+        driver_error: Sequence[int],
+        controller_breach: bool,
+        breach_reason: str,
+        x1: Sequence[float],
+        x2: Sequence[float],
+    ) -> bool:
+        """One cycle's verdict: True = keep running; False = stop (the first trigger starts ``stopping``).
+
+        Parameters
+        ----------
+        t : float
+            Loop time [s] of this cycle (the clock of the feedback ages).
+        feedback_age_s : sequence of float, one per wheel
+            Time since each wheel's last motion feedback [s]; NaN (never received) counts as stale.
+        driver_error : sequence of int, one per wheel
+            Error word of each drive's last heartbeat (0 = none).
+        controller_breach, breach_reason : bool, str
+            The controller's ``breach`` flag and ``breach_reason`` (barrier reached, or non-finite value).
+        x1, x2 : sequences of 3 floats
+            Measured (estimated) pose and velocity used by the controller this cycle.
+
+        Order of the checks (the first that fires is reported): stale feedback, driver error, controller
+        breach, non-finite state or torque, state constraints, requested stop.
+        """
+        if self.state != RUNNING:
+            if self.state == STARTING:
+                self._begin_stop(_T_NOT_STARTED, "not_started", t, t)
+            return False
+        timeout = self._timeout
+        for i in range(self.n):
+            age = feedback_age_s[i]
+            if not age <= timeout:  # also NaN: never received
+                event = t - age + timeout if math.isfinite(age) else t
+                self._trip_index = i
+                self._trip_value = age
+                return self._begin_stop(_T_STALE, "stale_feedback", t, event)
+        if self._check_hb:
+            for i in range(self.n):
+                code = driver_error[i]
+                if code != 0:
+                    self._trip_index = i
+                    self._trip_int = int(code)
+                    return self._begin_stop(_T_DRIVER, "driver_error", t, t)
+        if controller_breach:
+            self._trip_text = breach_reason
+            return self._begin_stop(
+                _T_BREACH, "barrier" if breach_reason.startswith("barrier") else "non_finite", t, t
+            )
+        isfinite = math.isfinite
+        for i in range(3):
+            if not isfinite(x1[i]):
+                self._trip_index = i
+                return self._begin_stop(_T_NONFINITE_X1, "non_finite", t, t)
+            if not isfinite(x2[i]):
+                self._trip_index = i
+                return self._begin_stop(_T_NONFINITE_X2, "non_finite", t, t)
+        if self._bad_tau:
+            return self._begin_stop(_T_NONFINITE_TAU, "non_finite", t, t)
+        # constraints: |x| and the prediction |x + ẋ·L| against margin · kc
+        L = self._lookahead
+        dt = t - self._t_prev  # NaN on the first cycle
+        # ẋ2: finite differences low-passed with time constant L, so that a one-cycle jump of x2 (an estimator
+        # correction after lost frames) moves the prediction by about the jump, not by L/dt times it
+        if dt > 0.0:
+            inv_dt = 1.0 / dt
+            beta = dt / (dt + L)
+        else:
+            inv_dt = beta = 0.0
+        lim1, lim2, prev, acc = self._lim1, self._lim2, self._x2_prev, self._x2_acc
+        for i in range(3):
+            p, v = x1[i], x2[i]
+            q = p + v * L  # ẋ1 = x2
+            a = abs(p) if abs(p) >= abs(q) else abs(q)
+            if a >= lim1[i]:
+                self._trip_index = i
+                self._trip_value = a
+                self._trip_limit = lim1[i]
+                return self._begin_stop(_T_X1, "state_limit", t, t)
+            acc[i] += beta * ((v - prev[i]) * inv_dt - acc[i])
+            w = v + acc[i] * L
+            b = abs(v) if abs(v) >= abs(w) else abs(w)
+            if b >= lim2[i]:
+                self._trip_index = i
+                self._trip_value = b
+                self._trip_limit = lim2[i]
+                return self._begin_stop(_T_X2, "state_limit", t, t)
+        for i in range(3):
+            prev[i] = x2[i]
+        self._t_prev = t
+        req = self._request
+        if req is not None:
+            self._trip_text = req[1]
+            return self._begin_stop(_T_REQUEST, req[0], t, t)
+        return True
+
+    def clamp(self, tau_in: Sequence[float], tau_out: Any) -> Any:
+        """Write ``tau_in`` clamped into [−tau_min, tau_max] per wheel into ``tau_out`` and return it.
+
+        NaN becomes 0, ±Inf the limit on its side; a non-finite value also makes the next :meth:`check`
+        stop with ``non_finite``. ``tau_out`` may be ``tau_in`` (in place). Outside ``running`` (stopping,
+        stopped, fault, starting) every output is 0.
+        """
+        lo, hi = self.tau_lo, self.tau_hi
+        if self.state != RUNNING:
+            for i in range(self.n):
+                tau_out[i] = 0.0
+            return tau_out
+        for i in range(self.n):
+            v = tau_in[i]
+            if v > hi[i]:  # +Inf too
+                tau_out[i] = hi[i]
+                self.clamped += 1
+                if v == _INF:
+                    self._bad_tau = True
+            elif v < lo[i]:  # −Inf too
+                tau_out[i] = lo[i]
+                self.clamped += 1
+                if v == -_INF:
+                    self._bad_tau = True
+            elif v == v:
+                tau_out[i] = v
+            else:  # NaN
+                tau_out[i] = 0.0
+                self.clamped += 1
+                self._bad_tau = True
+        return tau_out
+
+    # ---- stopping --------------------------------------------------------------------------------
+
+    def request_stop(self, reason: str = "signal", detail: str = "") -> None:
+        """Ask for an orderly stop at the next :meth:`check` (async-signal-safe: one attribute store)."""
+        self._request = (reason, detail)
+
+    def finish(self, t: float) -> None:
+        """The run reached its end: ``running`` → ``stopping`` with reason ``completed``."""
+        if self.state == RUNNING:
+            self._begin_stop(_T_FINISH, "completed", t, t)
+
+    def stopping_cycle(self) -> bool:
+        """Call once per cycle while stopping: True = send zero torque (again) this cycle.
+
+        Returns True ``stop_cycles`` times, then False; the state then goes ``stopping`` → ``stopped``
+        (``fault`` stays ``fault``). False at once in ``starting`` and ``running``.
+        """
+        if self.state != STOPPING and self.state != FAULT:
+            return False
+        if self._cycles_sent < self._stop_cycles:
+            self._cycles_sent += 1
+            return True
+        if self.state == STOPPING:
+            self.state = STOPPED
+        return False
+
+    @property
+    def running(self) -> bool:
+        return self.state == RUNNING
+
+    @property
+    def stopping(self) -> bool:
+        """A safe stop is in progress: send zero torque and call :meth:`stopping_cycle` each cycle."""
+        return self.state == STOPPING
+
+    @property
+    def stop_requested(self) -> bool:
+        """A stop was requested (signal) and not yet acted on (e.g. poll it while waiting at start-up)."""
+        return self._request is not None
+
+    @property
+    def tripped(self) -> bool:
+        """A stop for a safety reason (not a signal, not the end of the run)."""
+        return self.stop_reason is not None and self.stop_reason not in ORDERLY_REASONS
+
+    @property
+    def stop_latency_ms(self) -> float:
+        """Time from the triggering condition becoming true to the cycle that began the stop [ms]."""
+        return (self.stop_time_s - self.event_time_s) * 1e3
+
+    @property
+    def stop_detail(self) -> str:
+        """What tripped, in words (built on demand, never on the hot path)."""
+        k, i = self._trip, self._trip_index
+        if k == _T_NONE:
+            return ""
+        if k == _T_STALE:
+            age = self._trip_value
+            if math.isfinite(age):
+                return (
+                    f"{self._wheel_name(i)}: no motion feedback for {age * 1e3:.1f} ms "
+                    f"(timeout {self._timeout * 1e3:g} ms)"
+                )
+            return f"{self._wheel_name(i)}: no motion feedback received"
+        if k == _T_DRIVER:
+            return f"{self._wheel_name(i)}: the drive reports error 0x{self._trip_int:x}"
+        if k == _T_BREACH:
+            return f"controller: {self._trip_text}"
+        if k == _T_NONFINITE_X1:
+            return f"measured x1[{i}] ({_AXES[i]}) is not finite"
+        if k == _T_NONFINITE_X2:
+            return f"measured x2[{i}] ({_AXES[i]}) is not finite"
+        if k == _T_NONFINITE_TAU:
+            return "a torque sent was not finite (clamped; controller output NaN/Inf)"
+        if k == _T_X1:
+            return (
+                f"|x1[{i}]| ({_AXES[i]}) reaches {self._trip_value:.4g} ≥ {self.cfg.x1_margin:g} · kc1 = "
+                f"{self._trip_limit:.4g} (now or within {self._lookahead * 1e3:g} ms)"
+            )
+        if k == _T_X2:
+            return (
+                f"|x2[{i}]| ({_AXES[i]}) reaches {self._trip_value:.4g} ≥ {self.cfg.x2_margin:g} · kc2 = "
+                f"{self._trip_limit:.4g} (now or within {self._lookahead * 1e3:g} ms)"
+            )
+        if k == _T_REQUEST:
+            return f"stop requested ({self._trip_text})" if self._trip_text else "stop requested"
+        if k == _T_NOT_STARTED:
+            return "check() before a successful startup_check()"
+        if k == _T_STARTUP:
+            return "; ".join(self.startup_problems)
+        if k == _T_FINISH:
+            return "end of run"
+        return ""
+
+    def summary(self) -> dict[str, Any]:
+        """The ``safety`` block of metrics.json (NaN as null)."""
+
+        def num(v: float, nd: int) -> float | None:
+            return round(v, nd) if math.isfinite(v) else None
+
+        return {
+            "state": self.state,
+            "stop_reason": self.stop_reason,
+            "stop_time_s": num(self.stop_time_s, 6),
+            "stop_latency_ms": num(self.stop_latency_ms, 3),
+            "stop_detail": self.stop_detail,
+            "event_time_s": num(self.event_time_s, 6),
+            "clamped": self.clamped,
+        }
+
+    # ---- internals -------------------------------------------------------------------------------
+
+    def _begin_stop(self, trip: int, reason: str, t: float, event: float) -> bool:
+        """Latch the first trigger; always returns False (the value :meth:`check` returns)."""
+        if self.stop_reason is None:
+            self._trip = trip
+            self.stop_reason = reason
+            self.stop_time_s = t
+            self.event_time_s = event
+            self._cycles_sent = 0
+            if self.state != FAULT:
+                self.state = STOPPING
+        return False
+
+    def _wheel_name(self, i: int) -> str:
+        if self.node_ids is None:
+            return f"wheel {i}"
+        return f"wheel {i} (node {self.node_ids[i]})"
+
+
+def install_signal_handlers(
+    supervisor: SafetySupervisor, signals: Sequence[int] = (signal.SIGINT, signal.SIGTERM)
+) -> Callable[[], None]:
+    """Make SIGINT/SIGTERM request an orderly stop of ``supervisor``; returns a function restoring the old ones.
+
+    The handler only stores the request; the loop's next :meth:`SafetySupervisor.check` begins the stop
+    (zero torque, then the loop ends, the bus is shut down and telemetry written). Call from the main
+    thread (Python's rule for ``signal.signal``; ValueError otherwise).
+    """
+    names = {int(s): signal.Signals(s).name for s in signals}
+    previous: list[tuple[int, Any]] = []
+
+    def handler(signum: int, _frame: object) -> None:
+        supervisor.request_stop("signal", names.get(signum, "signal"))
+
+    try:
+        for s in signals:
+            previous.append((s, signal.signal(s, handler)))
+    except BaseException:
+        for s, old in reversed(previous):
+            signal.signal(s, old)
+        raise
+
+    def restore() -> None:
+        for s, old in reversed(previous):
+            signal.signal(s, old if old is not None else signal.SIG_DFL)
+        previous.clear()
+
+    return restore

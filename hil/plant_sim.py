@@ -1,0 +1,159 @@
+"""The plant simulator: the robot's stand-in on the CAN bus.
+
+True dynamics (:class:`hil.plant.RigidBodyPlant`, the ``plant:`` config section the controller never sees)
+behind a motor-driver emulator that answers on the bus exactly as the real drivers would. Two clocks:
+
+* ``lockstep_cycle(t)`` — handle the cycle's torque frames, integrate one control period, emit one
+  feedback frame per wheel: deterministic, as fast as the machine allows;
+* ``run_realtime(...)`` — wall-clock: integrate to the current time, handle frames, send cyclic frames.
+"""
+
+from __future__ import annotations
+
+import threading
+import time
+from typing import Any
+
+import can
+import numpy as np
+
+from drivers.wheel import WheelConfig
+from firmware_py.config import Config
+from firmware_py.timing import DeadlineClock
+from hil.emulator import FrameHook, MotorDriverEmulator, get_emulator
+from hil.plant import RigidBodyPlant
+
+
+def wheel_configs(cfg: Config) -> list[WheelConfig]:
+    """The three drives from the ``motors:`` section (shared by the robot side and the emulator)."""
+    d = cfg.motors.drives()
+    return [
+        WheelConfig(node_id=nid, gear_ratio=d.gear_ratio[i], direction=d.direction[i],
+                    torque_constant=d.torque_constant[i])
+        for i, nid in enumerate(d.node_ids)
+    ]
+
+
+def emulator_options(cfg: Config, protocol: str) -> dict[str, Any]:
+    h = cfg.hil
+    if protocol == "odrive":
+        return {
+            "encoder_rate_hz": h.encoder_rate_hz, "heartbeat_rate_hz": h.heartbeat_rate_hz,
+            "watchdog_timeout_s": h.watchdog_timeout_s or None, "cpr": cfg.estimator.encoder_cpr,
+            "pos_noise_counts": h.pos_noise_counts, "vel_noise_rev_s": h.vel_noise, "seed": h.seed,
+        }
+    return {"feedback_rate_hz": h.encoder_rate_hz, "command_timeout_s": h.watchdog_timeout_s or 0.1,
+            "seed": h.seed}
+
+
+class PlantSimulator:
+    """True robot + motor-driver emulator on ``bus``.
+
+    Parameters
+    ----------
+    cfg : Config
+        Uses ``plant``, ``initial``, ``motors``, ``hil``, ``sim.Ts``.
+    bus : can.BusABC
+        The plant's end of the bus.
+    protocol : str
+        Emulated drivers (``odrive`` or ``dji``).
+    frame_hook : FrameHook, optional
+        Fault injection on every outgoing frame.
+    """
+
+    def __init__(self, cfg: Config, bus: can.BusABC, protocol: str, frame_hook: FrameHook | None = None,
+                 lockstep: bool = False) -> None:
+        self.cfg = cfg
+        self.Ts = cfg.sim.Ts
+        self.body = RigidBodyPlant(cfg.plant, wheels=True)
+        self.body.reset(cfg.initial.x1, cfg.initial.x2)
+        self.tau = [0.0, 0.0, 0.0]
+        options = emulator_options(cfg, protocol)
+        for key in ("encoder_rate_hz", "feedback_rate_hz"):
+            if lockstep and key in options:
+                options[key] = 0.0  # lockstep: one feedback per cycle from feedback_now, none cyclic
+        self.emulator: MotorDriverEmulator = get_emulator(
+            protocol, bus, self, wheel_configs(cfg), frame_hook=frame_hook, **options
+        )
+        self.t = 0.0
+        self.steps = 0
+        #: applied-torque log for the true-state trace: rows t, x1, x2, tau (filled by the caller's choice)
+        self.history: list[tuple[float, ...]] = [(0.0, *self.body.s[:6], 0.0, 0.0, 0.0)]
+        self.record = False
+
+    # Plant protocol (hil.emulator.Plant) -------------------------------------------------------------
+    def wheel_angles(self) -> tuple[float, float, float]:
+        return self.body.wheel_angles()
+
+    def wheel_speeds(self) -> tuple[float, float, float]:
+        return self.body.wheel_speeds()
+
+    def set_wheel_torques(self, t0: float, t1: float, t2: float) -> None:
+        self.tau[0], self.tau[1], self.tau[2] = t0, t1, t2
+
+    # Integration --------------------------------------------------------------------------------------
+    def advance(self, dt: float) -> None:
+        """Integrate the true dynamics over dt with the drivers' present torques held."""
+        self.body.step(self.tau, dt, self.cfg.plant.substeps)
+        self.t += dt
+        self.steps += 1
+        if self.record:
+            s = self.body.s
+            self.history.append((self.t, s[0], s[1], s[2], s[3], s[4], s[5], *self.tau))
+
+    def lockstep_cycle(self) -> None:
+        """One control period: handle queued commands at t, integrate to t + Ts, send feedback at t + Ts."""
+        em = self.emulator
+        em.pump(self.t)
+        self.advance(self.Ts)
+        em.tick(self.t)
+        em.feedback_now(self.t)
+
+    def lockstep_serve(self, expected_frames: int, stop: threading.Event, timeout: float = 5.0) -> None:
+        """Cross-process lockstep: wait for each cycle's torque commands, then run :meth:`lockstep_cycle`.
+
+        A cycle completes when ``expected_frames`` torque frames arrived (or after ``timeout`` s of silence,
+        when the plant advances anyway, as the real robot's time would).
+        """
+        em = self.emulator
+        bus = em.bus
+        em.feedback_now(self.t)
+        while not stop.is_set():
+            got = 0
+            t_end = time.monotonic() + timeout
+            while got < expected_frames and not stop.is_set():
+                msg = bus.recv(min(0.05, max(0.0, t_end - time.monotonic())))
+                if msg is None:
+                    if time.monotonic() >= t_end:
+                        break
+                    continue
+                if em.handle(msg, self.t) and self._is_torque(msg):
+                    got += 1
+            if stop.is_set():
+                break
+            self.advance(self.Ts)
+            em.tick(self.t)
+            em.feedback_now(self.t)
+
+    def _is_torque(self, msg: can.Message) -> bool:
+        return self.emulator.is_torque_command(msg) if hasattr(self.emulator, "is_torque_command") else True
+
+    def run_realtime(self, stop: threading.Event, duration: float | None = None, rate_hz: float | None = None) -> None:
+        """Wall-clock plant: every period integrate to now, handle frames, send what is due."""
+        rate = rate_hz or max(1.0 / self.Ts, self.cfg.hil.encoder_rate_hz)
+        clock = DeadlineClock(1.0 / rate)
+        em = self.emulator
+        t0 = time.perf_counter()
+        em.feedback_now(0.0)
+        while not stop.is_set():
+            clock.wait()
+            now = time.perf_counter() - t0
+            if duration is not None and now > duration:
+                break
+            em.pump(self.t)
+            while self.t + self.Ts <= now:
+                self.advance(self.Ts)
+            em.tick(self.t)
+
+    def true_state(self) -> np.ndarray:
+        return np.array(self.body.s[:6])
