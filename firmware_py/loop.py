@@ -101,6 +101,7 @@ class ControlLoop:
         self.tau_prev = np.zeros(3)
         self.last_fb_t = np.zeros(3)
         self.fb_age = np.zeros(3)
+        self.angle_now = np.zeros(3)  # realtime: wheel angles carried forward to the cycle's time
         self.telemetry = TelemetryRing(TELEMETRY_COLUMNS, cfg.loop.telemetry_rows)
         self._row = np.zeros(len(TELEMETRY_COLUMNS))
 
@@ -124,13 +125,17 @@ class ControlLoop:
         perf, mono = time.perf_counter, time.monotonic
         o_sig, o_true = _C["sig0"], _C["x"]
         tau_cmd, tau_prev, last_fb_t, fb_age = self.tau_cmd, self.tau_prev, self.last_fb_t, self.fb_age
+        angle_now = self.angle_now
+        wall = time.time  # the clock of bus timestamps (python-can: kernel or send time, time.time() base)
         gc_was = gc.isenabled()
         if self.cfg.loop.gc_freeze:
             gc.collect()
             gc.freeze()
             gc.disable()
         est.reset(self.cfg.initial.x1, self.cfg.initial.x2)
+        # the start-up saw every wheel's feedback: ages count from the start of the run
         last_fb_t.fill(0.0)
+        t_est0 = wall()
         k = 0
         stopped_early = False
         try:
@@ -169,7 +174,16 @@ class ControlLoop:
                     continue
                 if lockstep:
                     group.tx_timestamp = t
-                est.update(t, fb.angle, fb.speed, tau_prev)
+                    est.update(t, fb.angle, fb.speed, tau_prev, fresh)
+                else:
+                    # Realtime: each frame was sampled when the driver sent it, not at this cycle's wake-up.
+                    # Carry every fresh angle forward by its own age (φ + ω·age) and estimate at the wall
+                    # time of this cycle: a 1 ms phase slip at 2 rad/s is 2e-3 rad, ~10σ of the encoder.
+                    t_now = wall()
+                    for i in range(3):
+                        age = t_now - fb.stamp[i]
+                        angle_now[i] = fb.angle[i] + fb.speed[i] * age if 0.0 <= age < 0.05 else fb.angle[i]
+                    est.update(t_now - t_est0, angle_now, fb.speed, tau_prev, fresh)
                 tau = ctrl.step(t, est.x1, est.x2)
                 if safety.check(t, fb_age, fb.axis_error, ctrl.breach, ctrl.breach_reason, est.x1, est.x2):
                     safety.clamp(tau, tau_cmd)  # second line of defence, whatever the controller said

@@ -53,24 +53,28 @@ class SafetyConfig:
     feedback_timeout_s: float = param(
         0.02, "safe stop when any wheel's last motion feedback is older than this", "s", gt=0, le=10.0
     )
-    stop_cycles: int = param(5, "control cycles of zero torque sent on a safe stop before the loop ends", "", ge=1,
-                             le=10000)
+    stop_cycles: int = param(
+        5, "control cycles of zero torque sent on a safe stop before the loop ends", "", ge=1, le=10000
+    )
     x1_margin: float = param(
-        0.98, "safe stop when |x1| (now or predicted) reaches this fraction of constraints.kc1", "", gt=0, le=1.0
+        0.98, "safe stop when abs(x1) (now or predicted) reaches this fraction of constraints.kc1", "", gt=0, le=1.0
     )
     x2_margin: float = param(
-        0.98, "safe stop when |x2| (now or predicted) reaches this fraction of constraints.kc2", "", gt=0, le=1.0
+        0.98, "safe stop when abs(x2) (now or predicted) reaches this fraction of constraints.kc2", "", gt=0, le=1.0
     )
     lookahead_s: float = param(
         0.005,
-        "prediction horizon of 'about to be crossed': |x + ẋ·lookahead| (ẋ1 = x2; ẋ2 finite differences "
+        "prediction horizon of 'about to be crossed': abs(x + ẋ·lookahead) (ẋ1 = x2; ẋ2 finite differences "
         "low-passed with this time constant); 0 = off",
         "s",
         ge=0,
         le=1.0,
     )
     startup_timeout_s: float = param(
-        2.0, "at start-up, wait this long for every drive's heartbeat/feedback and expected axis state", "s", gt=0,
+        2.0,
+        "at start-up, wait this long for every drive's heartbeat/feedback and expected axis state",
+        "s",
+        gt=0,
         le=600.0,
     )
     check_heartbeat: bool = param(True, "safe stop when a drive reports an error in its heartbeat (axis_error ≠ 0)")
@@ -317,9 +321,7 @@ class SafetySupervisor:
                     return self._begin_stop(_T_DRIVER, "driver_error", t, t)
         if controller_breach:
             self._trip_text = breach_reason
-            return self._begin_stop(
-                _T_BREACH, "barrier" if breach_reason.startswith("barrier") else "non_finite", t, t
-            )
+            return self._begin_stop(_T_BREACH, "barrier" if breach_reason.startswith("barrier") else "non_finite", t, t)
         isfinite = math.isfinite
         for i in range(3):
             if not isfinite(x1[i]):

@@ -75,6 +75,9 @@ def _type_name(tp: Any) -> str:
     origin = typing.get_origin(tp)
     if origin is tuple:
         return "list of integers" if typing.get_args(tp)[0] is int else "list of numbers"
+    if isinstance(tp, types.UnionType) or origin is typing.Union:
+        inner = [a for a in typing.get_args(tp) if a is not type(None)]
+        return " or ".join(_type_name(a) for a in inner) + " or null"
     return getattr(tp, "__name__", str(tp))
 
 
@@ -99,6 +102,9 @@ def _check_bounds(path: str, v: float, meta: dict[str, Any], problems: list[str]
 
 def _convert(path: str, value: Any, tp: Any, meta: dict[str, Any], problems: list[str]) -> Any:
     """Convert one YAML value to the declared type, appending problems; returns None on failure."""
+    if isinstance(value, int) and not isinstance(value, bool) and abs(value) > 2**53:
+        problems.append(f"{path}: {str(value)[:20]}… is out of range")
+        return None
     if dataclasses.is_dataclass(tp):
         return parse_section(tp, value, path, problems)
     if _is_vec3(tp):
@@ -108,31 +114,13 @@ def _convert(path: str, value: Any, tp: Any, meta: dict[str, Any], problems: lis
             shape = f"a list of {len(value)}" if isinstance(value, list) else type(value).__name__
             problems.append(f"{path}: expected a list of 3 numbers (or one number for all three), got {shape}")
             return None
-        out = []
-        for i, v in enumerate(value):
-            if not _is_number(v):
-                problems.append(f"{path}[{i}]: expected a number, got {v!r}")
-                return None
-            _check_bounds(f"{path}[{i}]", float(v), meta, problems)
-            out.append(float(v))
-        return tuple(out)
+        return _convert_items(path, value, float, meta, problems)
     origin = typing.get_origin(tp)
     if origin is tuple:  # variable-length tuple[int, ...] / tuple[float, ...]
-        elem = typing.get_args(tp)[0]
         if not isinstance(value, list):
             problems.append(f"{path}: expected a list, got {type(value).__name__}")
             return None
-        out = []
-        for i, v in enumerate(value):
-            if elem is int and (not isinstance(v, int) or isinstance(v, bool)):
-                problems.append(f"{path}[{i}]: expected an integer, got {v!r}")
-                return None
-            if elem is float and not _is_number(v):
-                problems.append(f"{path}[{i}]: expected a number, got {v!r}")
-                return None
-            _check_bounds(f"{path}[{i}]", float(v), meta, problems)
-            out.append(elem(v))
-        return tuple(out)
+        return _convert_items(path, value, typing.get_args(tp)[0], meta, problems)
     if tp is float:
         if not _is_number(value):
             problems.append(f"{path}: expected a number, got {value!r}")
@@ -165,6 +153,17 @@ def _convert(path: str, value: Any, tp: Any, meta: dict[str, Any], problems: lis
         inner = next(a for a in typing.get_args(tp) if a is not type(None))
         return _convert(path, value, inner, meta, problems)
     raise AssertionError(f"schema type not supported: {tp!r} at {path}")
+
+
+def _convert_items(path: str, items: list[Any], elem: Any, meta: dict[str, Any], problems: list[str]) -> Any:
+    """Each element of a list as a scalar of type ``elem`` (same checks, indexed key paths)."""
+    out = []
+    for i, v in enumerate(items):
+        c = _convert(f"{path}[{i}]", v, elem, meta, problems)
+        if c is None:
+            return None
+        out.append(c)
+    return tuple(out)
 
 
 T = TypeVar("T")

@@ -78,12 +78,13 @@ class LossConfig:
     """Random loss of outgoing frames: independent losses and bursts of consecutive losses."""
 
     probability: float = param(0.0, "probability that a selected frame is lost", "", ge=0, le=1)
-    burst_rate_hz: float = param(0.0, "mean rate at which loss bursts start (Poisson); 0 = no bursts", "1/s",
-                                 ge=0, le=1e5)
-    burst_length: int = param(10, "consecutive selected frames lost per burst (all wheels counted)", "frames",
-                              ge=1, le=1_000_000)
-    frames: str = param("all", "frames concerned: all, feedback (motion) or status (heartbeat)",
-                        choices=FRAME_KINDS)
+    burst_rate_hz: float = param(
+        0.0, "mean rate at which loss bursts start (Poisson); 0 = no bursts", "1/s", ge=0, le=1e5
+    )
+    burst_length: int = param(
+        10, "consecutive selected frames lost per burst (all wheels counted)", "frames", ge=1, le=1_000_000
+    )
+    frames: str = param("all", "frames concerned: all, feedback (motion) or status (heartbeat)", choices=FRAME_KINDS)
     start_s: float = param(0.0, "active from this time", "s", ge=0)
     end_s: float | None = param(None, "active until this time (none: to the end)", "s", ge=0)
 
@@ -100,10 +101,10 @@ class LatencyConfig:
     """Delivery delay of outgoing frames: delay + uniform jitter in [0, jitter]."""
 
     delay_s: float = param(0.0, "added delivery delay", "s", ge=0, le=10.0)
-    jitter_s: float = param(0.0, "extra uniform random delay in [0, jitter] (frames may be reordered)", "s",
-                            ge=0, le=10.0)
-    frames: str = param("all", "frames concerned: all, feedback (motion) or status (heartbeat)",
-                        choices=FRAME_KINDS)
+    jitter_s: float = param(
+        0.0, "extra uniform random delay in [0, jitter] (frames may be reordered)", "s", ge=0, le=10.0
+    )
+    frames: str = param("all", "frames concerned: all, feedback (motion) or status (heartbeat)", choices=FRAME_KINDS)
     start_s: float = param(0.0, "active from this time", "s", ge=0)
     end_s: float | None = param(None, "active until this time (none: to the end)", "s", ge=0)
 
@@ -143,10 +144,12 @@ class WheelDropoutConfig:
 class MalformedConfig:
     """Malformed frames derived from real outgoing frames; each enabled kind equally likely."""
 
-    rate: float = param(0.0, "fraction of outgoing frames that get a malformed companion (or replacement)", "",
-                        ge=0, le=1)
-    mode: str = param("insert", "insert: sent after the real frame; replace: sent instead of it",
-                      choices=("insert", "replace"))
+    rate: float = param(
+        0.0, "fraction of outgoing frames that get a malformed companion (or replacement)", "", ge=0, le=1
+    )
+    mode: str = param(
+        "insert", "insert: sent after the real frame; replace: sent instead of it", choices=("insert", "replace")
+    )
     wrong_dlc: bool = param(True, "kind: the DLC truncated (or, for a 0-byte frame, extended)")
     nan: bool = param(True, "kind: a 4-byte slot overwritten with a float32 NaN (either byte order)")
     inf: bool = param(True, "kind: a 4-byte slot overwritten with a float32 ±Inf")
@@ -172,8 +175,7 @@ class DriverErrorConfig:
 
     wheel: int = param(0, "wheel index (0..2)", "", ge=0, le=2)
     at_s: float | None = param(None, "time the error appears (none: off)", "s", ge=0)
-    code: int = param(0x40, "error word reported (ODrive axis_error; 0x40 = MOTOR_FAILED)", "", ge=1,
-                      le=0xFFFFFFFF)
+    code: int = param(0x40, "error word reported (ODrive axis_error; 0x40 = MOTOR_FAILED)", "", ge=1, le=0xFFFFFFFF)
 
 
 @dataclass(frozen=True)
@@ -182,9 +184,13 @@ class EncoderConfig:
 
     angle_noise_std: float = param(0.0, "Gaussian noise on each wheel angle read", "rad", ge=0, le=100.0)
     speed_noise_std: float = param(0.0, "Gaussian noise on each wheel speed read", "rad/s", ge=0, le=1000.0)
-    counts_per_rev: int | None = param(None, "quantise wheel angles to this many counts per wheel revolution "
-                                             "(none: the emulator's own quantisation only)", "", ge=1,
-                                       le=1 << 30)
+    counts_per_rev: int | None = param(
+        None,
+        "quantise wheel angles to this many counts per wheel revolution (none: the emulator's own quantisation only)",
+        "",
+        ge=1,
+        le=1_000_000_000,
+    )
 
     @property
     def enabled(self) -> bool:
@@ -211,8 +217,9 @@ class ExpectedConfig:
     """What the scenario should do to a correct robot stack (for tests and reports; not enforced here)."""
 
     outcome: str = param("completes", "the run completes, or ends in a safe stop", choices=("completes", "safe_stop"))
-    stop_reason: str | None = param(None, "the supervisor's stop_reason when outcome is safe_stop",
-                                    choices=tuple(STOP_REASONS))
+    stop_reason: str | None = param(
+        None, "the supervisor's stop_reason when outcome is safe_stop", choices=tuple(STOP_REASONS)
+    )
 
     def __post_init__(self) -> None:
         if self.outcome == "completes" and self.stop_reason is not None:
@@ -282,8 +289,19 @@ class FaultCounts:
     """What was injected (for metrics.json ``faults``)."""
 
     __slots__ = (
-        "burst_lost", "bursts", "commands_silenced", "delayed", "driver_errors", "frames", "lost", "malformed",
-        "malformed_skipped", "plant_changes", "queue_overflow", "silenced", "wheel_silenced",
+        "burst_lost",
+        "bursts",
+        "commands_silenced",
+        "delayed",
+        "driver_errors",
+        "frames",
+        "lost",
+        "malformed",
+        "malformed_skipped",
+        "plant_changes",
+        "queue_overflow",
+        "silenced",
+        "wheel_silenced",
     )
 
     def __init__(self) -> None:
@@ -336,8 +354,9 @@ def _window(start: float | None, end: float | None) -> tuple[float, float]:
     return float(start), (_INF_T if end is None else float(end))
 
 
-def _copy_frame(msg: can.Message, arbitration_id: int | None = None, data: bytes | bytearray | None = None,
-                dlc: int | None = None) -> can.Message:
+def _copy_frame(
+    msg: can.Message, arbitration_id: int | None = None, data: bytes | bytearray | None = None, dlc: int | None = None
+) -> can.Message:
     data = bytearray(msg.data) if data is None else bytearray(data)
     return can.Message(
         timestamp=msg.timestamp,
@@ -515,8 +534,11 @@ class FaultInjector:
             or (hasattr(body, "set_params") and dataclasses.is_dataclass(self._plant_base))
         ):
             raise ValueError("fault plant: the attached plant has no apply_plant_changes() or body.set_params()")
-        if self.cfg.encoder.enabled and hasattr(emulator, "plant") and not isinstance(emulator.plant,
-                                                                                      NoisyEncoderPlant):
+        if (
+            self.cfg.encoder.enabled
+            and hasattr(emulator, "plant")
+            and not isinstance(emulator.plant, NoisyEncoderPlant)
+        ):
             emulator.plant = NoisyEncoderPlant(emulator.plant, self)
         self._next_event = min(self._error_at, self._plant_at)
 

@@ -77,6 +77,9 @@ class PlantSimulator:
         )
         self.t = 0.0
         self.steps = 0
+        #: the experiment starts with the first torque command on the bus (the controller's start-up):
+        #: until then a realtime plant stands at its initial state instead of coasting away
+        self.started = False
         #: applied-torque log for the true-state trace: rows t, x1, x2, tau (filled by the caller's choice)
         self.history: list[tuple[float, ...]] = [(0.0, *self.body.s[:6], 0.0, 0.0, 0.0)]
         self.record = False
@@ -121,39 +124,60 @@ class PlantSimulator:
         while not stop.is_set():
             got = 0
             t_end = time.monotonic() + timeout
+            was_started = self.started
             while got < expected_frames and not stop.is_set():
                 msg = bus.recv(min(0.05, max(0.0, t_end - time.monotonic())))
                 if msg is None:
                     if time.monotonic() >= t_end:
                         break
                     continue
-                if em.handle(msg, self.t) and self._is_torque(msg):
+                if em.handle(msg, self.t) and em.is_torque_command(msg):
                     got += 1
+                    self.started = True
             if stop.is_set():
                 break
-            self.advance(self.Ts)
+            if was_started:  # the start-up's zero torques do not advance the experiment's clock
+                self.advance(self.Ts)
             em.tick(self.t)
             em.feedback_now(self.t)
 
-    def _is_torque(self, msg: can.Message) -> bool:
-        return self.emulator.is_torque_command(msg) if hasattr(self.emulator, "is_torque_command") else True
-
     def run_realtime(self, stop: threading.Event, duration: float | None = None, rate_hz: float | None = None) -> None:
-        """Wall-clock plant: every period integrate to now, handle frames, send what is due."""
+        """Wall-clock plant: every period handle frames, integrate to now, send what is due.
+
+        The drivers' clock (cyclic frames, watchdog) is wall time since this call; the plant's own time
+        starts with the first applied torque (:attr:`started`), so that the robot stands still while the
+        controller starts up, and ``self.t`` is then the experiment's time.
+        """
         rate = rate_hz or max(1.0 / self.Ts, self.cfg.hil.encoder_rate_hz)
-        clock = DeadlineClock(1.0 / rate)
+        clock = DeadlineClock(1.0 / rate, spin_s=0.0)  # no busy-wait: it would hold the GIL from the loop
         em = self.emulator
-        t0 = time.perf_counter()
+        perf = time.perf_counter
+        w0 = perf()
+        t_start: float | None = None
         em.feedback_now(0.0)
         while not stop.is_set():
             clock.wait()
-            now = time.perf_counter() - t0
-            if duration is not None and now > duration:
+            wall = perf() - w0
+            if duration is not None and wall > duration:
                 break
-            em.pump(self.t)
-            while self.t + self.Ts <= now:
-                self.advance(self.Ts)
-            em.tick(self.t)
+            self._handle_queued(wall)
+            if self.started:
+                if t_start is None:
+                    t_start = wall
+                while self.t + self.Ts <= wall - t_start:
+                    self.advance(self.Ts)
+            em.tick(wall)
+
+    def _handle_queued(self, now: float) -> None:
+        """Handle every frame already on the bus; the first torque command starts the experiment."""
+        em = self.emulator
+        recv = em.bus.recv
+        for _ in range(10_000):
+            msg = recv(0.0)
+            if msg is None:
+                break
+            if em.handle(msg, now) and not self.started and em.is_torque_command(msg):
+                self.started = True
 
     def true_state(self) -> np.ndarray:
         return np.array(self.body.s[:6])

@@ -108,7 +108,8 @@ def run_hil(cfg: Config, o: HILOptions) -> tuple[dict[str, Any], int]:
     channel = cfg.bus.channel if not in_process else (o.channel or f"omr-hil-{uuid.uuid4().hex[:8]}")
     ctrl = make_controller(o.controller, cfg)
     c = cfg.constraints
-    safety = SafetySupervisor(cfg.safety, c.kc1, c.kc2, c.tau_min, c.tau_max)
+    safety = SafetySupervisor(cfg.safety, c.kc1, c.kc2, c.tau_min, c.tau_max,
+                              node_ids=cfg.motors.drives().node_ids)
     est = make_estimator(cfg)
     faults = None
     if o.faults is not None and in_process:
@@ -161,6 +162,13 @@ def run_hil(cfg: Config, o: HILOptions) -> tuple[dict[str, Any], int]:
             plant.emulator.pump(0.0)
             plant.emulator.feedback_now(0.0)
             ready = group.startup(timeout=1.0)
+            # wait for every wheel's first motion feedback (a fault may delay it): the drivers' clock runs,
+            # the robot does not move before the first torque command
+            for j in range(1, 200):
+                if all(group.feedback.motion_count > 0):
+                    break
+                plant.emulator.tick(j * cfg.sim.Ts)
+                group.collect(time.monotonic() + 0.002)
         else:
             ready = _wait_ready(group, timeout=20.0, proc=proc)
         problems = safety.startup_check(_nodes_seen(group), [group.protocol.wheel_ready(group.feedback, i)
@@ -169,6 +177,7 @@ def run_hil(cfg: Config, o: HILOptions) -> tuple[dict[str, Any], int]:
             group.stop()
             raise HILSetupError("drives not ready: " + "; ".join(problems or ["no feedback from the plant"]))
         group.reset_counters()
+        group.reset_decoding()  # the run starts now: no unwrapping across the start-up pause
 
         after_send = None
         if plant is not None and cfg.loop.clock == "lockstep":
@@ -205,7 +214,8 @@ def run_hil(cfg: Config, o: HILOptions) -> tuple[dict[str, Any], int]:
         from tools import figures
 
         figures.plot_dir(out, cfg)
-    return metrics, (1 if res.stopped or metrics["safety"]["state"] in ("stopped", "fault") else 0)
+    # 0: the run completed; 1: a safety stop (or SIGINT/SIGTERM) ended it early
+    return metrics, (0 if safety.stop_reason == "completed" else 1)
 
 
 EST_COLUMNS = ("est_x", "est_y", "est_theta", "est_vx", "est_vy", "est_omega")

@@ -43,7 +43,12 @@ from hil.plant import RigidBodyPlant
 
 FAULTS_DIR = Path(__file__).resolve().parent.parent / "config" / "faults"
 SCENARIOS = (
-    "feedback-loss-20", "latency-2ms", "bus-silence", "wheel-dropout", "malformed-frames", "driver-error",
+    "feedback-loss-20",
+    "latency-2ms",
+    "bus-silence",
+    "wheel-dropout",
+    "malformed-frames",
+    "driver-error",
     "plant-uncertainty",
 )
 ODRIVE_WHEELS = [WheelConfig(0), WheelConfig(1), WheelConfig(2)]
@@ -64,8 +69,9 @@ def hb(node: int, err: int = 0, state: int = 8) -> can.Message:
 
 
 def dji_fb(esc: int) -> can.Message:
-    return can.Message(arbitration_id=dji.feedback_id(esc), is_extended_id=False,
-                       data=dji.encode_feedback(4000, 120, -300, 30))
+    return can.Message(
+        arbitration_id=dji.feedback_id(esc), is_extended_id=False, data=dji.encode_feedback(4000, 120, -300, 30)
+    )
 
 
 def odrive_cycle(t: float) -> list[can.Message]:
@@ -136,8 +142,9 @@ def test_no_faults_passes_every_frame_unchanged() -> None:
 
 
 def test_random_loss_rate_matches_and_spares_other_frames() -> None:
-    inj = FaultInjector(faults(loss={"probability": 0.2, "frames": "feedback"}), seed=7,
-                        protocol="odrive", wheels=ODRIVE_WHEELS)
+    inj = FaultInjector(
+        faults(loss={"probability": 0.2, "frames": "feedback"}), seed=7, protocol="odrive", wheels=ODRIVE_WHEELS
+    )
     sent = {"enc": 0, "hb": 0}
     got = {"enc": 0, "hb": 0}
     for k in range(10_000):
@@ -261,8 +268,7 @@ def _drain(bus: can.BusABC) -> list[can.Message]:
 def test_latency_through_the_emulator_hook(pair) -> None:
     bus, probe = pair
     inj = FaultInjector(faults(latency={"delay_s": 0.002, "frames": "feedback"}))
-    emu = ODriveEmulator(bus, FakePlant(), ODRIVE_WHEELS, encoder_rate_hz=0, heartbeat_rate_hz=0,
-                         frame_hook=inj.hook)
+    emu = ODriveEmulator(bus, FakePlant(), ODRIVE_WHEELS, encoder_rate_hz=0, heartbeat_rate_hz=0, frame_hook=inj.hook)
     inj.attach(emu)
     emu.feedback_now(0.0)
     assert _drain(probe) == []
@@ -303,10 +309,13 @@ def test_silence_window_ends_and_commands_can_be_silenced_too() -> None:
     assert inj.counts.commands_silenced == 1
 
 
-@pytest.mark.parametrize(("name", "wheels", "frames"), [
-    ("odrive", ODRIVE_WHEELS, lambda t: odrive_cycle(t)),
-    ("dji", DJI_WHEELS, lambda t: [dji_fb(e) for e in (1, 2, 3)]),
-])
+@pytest.mark.parametrize(
+    ("name", "wheels", "frames"),
+    [
+        ("odrive", ODRIVE_WHEELS, lambda t: odrive_cycle(t)),
+        ("dji", DJI_WHEELS, lambda t: [dji_fb(e) for e in (1, 2, 3)]),
+    ],
+)
 def test_wheel_dropout_silences_only_that_wheel(name, wheels, frames) -> None:
     inj = FaultInjector(faults(wheel_dropout={"wheel": 2, "start_s": 5.0}), protocol=name, wheels=wheels)
     decoder = get_protocol(name)
@@ -346,10 +355,13 @@ def _category(orig: can.Message, bad: can.Message, code: int) -> str:
     return "nan_or_inf"
 
 
-@pytest.mark.parametrize(("name", "wheels", "frames"), [
-    ("odrive", ODRIVE_WHEELS, lambda t: odrive_cycle(t)),
-    ("dji", DJI_WHEELS, lambda t: [dji_fb(e) for e in (1, 2, 3)]),
-])
+@pytest.mark.parametrize(
+    ("name", "wheels", "frames"),
+    [
+        ("odrive", ODRIVE_WHEELS, lambda t: odrive_cycle(t)),
+        ("dji", DJI_WHEELS, lambda t: [dji_fb(e) for e in (1, 2, 3)]),
+    ],
+)
 def test_malformed_frames_are_rejected_by_the_protocol_decoder(name, wheels, frames) -> None:
     inj = FaultInjector(faults(malformed={"rate": 1.0}), seed=3, protocol=name, wheels=wheels)
     decoder = get_protocol(name)
@@ -382,8 +394,12 @@ def test_malformed_frames_are_rejected_by_the_protocol_decoder(name, wheels, fra
 
 
 def test_unknown_ids_never_address_a_configured_drive() -> None:
-    inj = FaultInjector(faults(malformed={"rate": 1.0, "wrong_dlc": False, "nan": False, "inf": False,
-                                          "wrong_node": False}), seed=2, protocol="odrive", wheels=ODRIVE_WHEELS)
+    inj = FaultInjector(
+        faults(malformed={"rate": 1.0, "wrong_dlc": False, "nan": False, "inf": False, "wrong_node": False}),
+        seed=2,
+        protocol="odrive",
+        wheels=ODRIVE_WHEELS,
+    )
     ids = set()
     for k in range(3000):
         ids.add(list(inj.outgoing(enc(k % 3), k * 1e-3))[1][1].arbitration_id)
@@ -392,9 +408,22 @@ def test_unknown_ids_never_address_a_configured_drive() -> None:
 
 
 def test_malformed_rate_and_replace_mode() -> None:
-    inj = FaultInjector(faults(malformed={"rate": 0.05, "mode": "replace", "wrong_dlc": True, "nan": False,
-                                          "inf": False, "unknown_id": False, "wrong_node": False}),
-                        seed=9, protocol="odrive", wheels=ODRIVE_WHEELS)
+    inj = FaultInjector(
+        faults(
+            malformed={
+                "rate": 0.05,
+                "mode": "replace",
+                "wrong_dlc": True,
+                "nan": False,
+                "inf": False,
+                "unknown_id": False,
+                "wrong_node": False,
+            }
+        ),
+        seed=9,
+        protocol="odrive",
+        wheels=ODRIVE_WHEELS,
+    )
     replaced = 0
     for k in range(20_000):
         msg = enc(k % 3)
@@ -409,9 +438,21 @@ def test_malformed_rate_and_replace_mode() -> None:
 
 def test_heartbeats_get_kinds_that_make_them_invalid() -> None:
     # a heartbeat has no float: NaN/Inf cannot make it invalid, another kind is used instead
-    inj = FaultInjector(faults(malformed={"rate": 1.0, "nan": True, "inf": True, "wrong_dlc": True,
-                                          "unknown_id": False, "wrong_node": False}),
-                        seed=1, protocol="odrive", wheels=ODRIVE_WHEELS)
+    inj = FaultInjector(
+        faults(
+            malformed={
+                "rate": 1.0,
+                "nan": True,
+                "inf": True,
+                "wrong_dlc": True,
+                "unknown_id": False,
+                "wrong_node": False,
+            }
+        ),
+        seed=1,
+        protocol="odrive",
+        wheels=ODRIVE_WHEELS,
+    )
     decoder = get_protocol("odrive")
     decoder.configure(ODRIVE_WHEELS)
     fb = WheelFeedback(3)
@@ -429,8 +470,9 @@ def test_heartbeats_get_kinds_that_make_them_invalid() -> None:
 def test_driver_error_reaches_the_odrive_heartbeat(pair) -> None:
     bus, probe = pair
     inj = FaultInjector(load_faults(FAULTS_DIR / "driver-error.yaml"))
-    emu = ODriveEmulator(bus, FakePlant(), ODRIVE_WHEELS, encoder_rate_hz=1000, heartbeat_rate_hz=100,
-                         frame_hook=inj.hook)
+    emu = ODriveEmulator(
+        bus, FakePlant(), ODRIVE_WHEELS, encoder_rate_hz=1000, heartbeat_rate_hz=100, frame_hook=inj.hook
+    )
     inj.attach(emu)
     decoder = get_protocol("odrive")
     decoder.configure(ODRIVE_WHEELS)
@@ -472,8 +514,9 @@ class FakePlantSim:
 
     def __init__(self, bus: can.BusABC, hook) -> None:
         self.body = RigidBodyPlant(PlantConfig(), wheels=True)
-        self.emulator = ODriveEmulator(bus, self, ODRIVE_WHEELS, encoder_rate_hz=0, heartbeat_rate_hz=0,
-                                       frame_hook=hook)
+        self.emulator = ODriveEmulator(
+            bus, self, ODRIVE_WHEELS, encoder_rate_hz=0, heartbeat_rate_hz=0, frame_hook=hook
+        )
 
     def wheel_angles(self):
         return self.body.wheel_angles()
@@ -561,8 +604,7 @@ def test_unknown_key_names_the_path_and_suggests(tmp_path: Path) -> None:
 
 
 def test_out_of_range_and_wrong_type(tmp_path: Path) -> None:
-    problems = _problems(tmp_path, "loss:\n  probability: 1.5\nlatency:\n  delay_s: soon\nwheel_dropout:\n"
-                                   "  wheel: 3\n")
+    problems = _problems(tmp_path, "loss:\n  probability: 1.5\nlatency:\n  delay_s: soon\nwheel_dropout:\n  wheel: 3\n")
     text = "\n".join(problems)
     assert "loss.probability: must be <= 1" in text
     assert "latency.delay_s: expected a number" in text
@@ -572,8 +614,11 @@ def test_out_of_range_and_wrong_type(tmp_path: Path) -> None:
 def test_window_and_cross_field_errors(tmp_path: Path) -> None:
     (p,) = _problems(tmp_path, "silence:\n  start_s: 5\n  end_s: 4\n")
     assert "silence:" in p and "end_s" in p
-    (p,) = _problems(tmp_path, "malformed:\n  rate: 0.1\n  wrong_dlc: false\n  nan: false\n  inf: false\n"
-                               "  unknown_id: false\n  wrong_node: false\n")
+    (p,) = _problems(
+        tmp_path,
+        "malformed:\n  rate: 0.1\n  wrong_dlc: false\n  nan: false\n  inf: false\n"
+        "  unknown_id: false\n  wrong_node: false\n",
+    )
     assert "malformed:" in p and "kind" in p
     (p,) = _problems(tmp_path, "expected:\n  outcome: completes\n  stop_reason: barrier\n")
     assert "expected:" in p
@@ -598,15 +643,48 @@ def test_empty_file_means_no_faults(tmp_path: Path) -> None:
     assert load_faults(p) == FaultConfig()
 
 
-_KEYS = st.sampled_from([
-    "description", "seed", "loss", "latency", "silence", "wheel_dropout", "malformed", "driver_error", "encoder",
-    "plant", "expected", "probability", "burst_rate_hz", "burst_length", "frames", "start_s", "end_s", "delay_s",
-    "jitter_s", "commands", "wheel", "rate", "mode", "nan", "inf", "at_s", "code", "counts_per_rev",
-    "friction_factor", "outcome", "stop_reason",
-]) | st.text(max_size=8)
+_KEYS = st.sampled_from(
+    [
+        "description",
+        "seed",
+        "loss",
+        "latency",
+        "silence",
+        "wheel_dropout",
+        "malformed",
+        "driver_error",
+        "encoder",
+        "plant",
+        "expected",
+        "probability",
+        "burst_rate_hz",
+        "burst_length",
+        "frames",
+        "start_s",
+        "end_s",
+        "delay_s",
+        "jitter_s",
+        "commands",
+        "wheel",
+        "rate",
+        "mode",
+        "nan",
+        "inf",
+        "at_s",
+        "code",
+        "counts_per_rev",
+        "friction_factor",
+        "outcome",
+        "stop_reason",
+    ]
+) | st.text(max_size=8)
 _SCALARS = (
-    st.none() | st.booleans() | st.integers() | st.integers(min_value=-(10**400), max_value=10**400)
-    | st.floats(allow_nan=True, allow_infinity=True) | st.text(max_size=10)
+    st.none()
+    | st.booleans()
+    | st.integers()
+    | st.integers(min_value=-(10**400), max_value=10**400)
+    | st.floats(allow_nan=True, allow_infinity=True)
+    | st.text(max_size=10)
     | st.sampled_from(["all", "feedback", "insert", "replace", "safe_stop", "barrier"])
 )
 _YAMLISH = st.recursive(

@@ -212,8 +212,11 @@ limit = st.floats(min_value=1e-9, max_value=1e12, allow_nan=False, allow_infinit
 
 
 @settings(max_examples=400, deadline=None)
-@given(tau=st.lists(any_float, min_size=3, max_size=3), lo=st.lists(limit, min_size=3, max_size=3),
-       hi=st.lists(limit, min_size=3, max_size=3))
+@given(
+    tau=st.lists(any_float, min_size=3, max_size=3),
+    lo=st.lists(limit, min_size=3, max_size=3),
+    hi=st.lists(limit, min_size=3, max_size=3),
+)
 def test_clamp_never_exceeds_the_limits(tau: list[float], lo: list[float], hi: list[float]) -> None:
     sup = SafetySupervisor(SafetyConfig(), KC1, KC2, lo, hi)
     sup.startup_check([True] * 3, [True] * 3)
