@@ -83,3 +83,13 @@ loop:
 
 hil:
   encoder_rate_hz: 500.0   # Get_Encoder_Estimates cyclic at the control rate
+
+safety:
+  # This shared 2-core VM stalls a process for 5–60 ms about twice a second (a bare 1 kHz loop under
+  # SCHED_FIFO shows it too: hypervisor steal). A 20 ms feedback timeout trips on those stalls.
+  feedback_timeout_s: 0.1
+
+estimator:
+  # Realtime: a reading's age is known only to the bus timestamp's accuracy; at ~2.5 rad/s a 0.5 ms timing
+  # error is 1e-3 rad, ~6× the quantisation σ. Trust the angle accordingly (the drives' speed fills in).
+  angle_sigma: 0.002

@@ -282,6 +282,8 @@ class EstimatorConfig:
     """Kalman filter per wheel (filterpy) and odometry."""
 
     encoder_cpr: int = param(8192, "encoder counts per motor revolution", "", ge=1)
+    angle_sigma: float = param(0.0, "std of a wheel-angle reading; 0: the encoder's quantisation (2π/cpr/N)/√12. "
+                               "Realtime: add ω·(timing jitter)", "rad", ge=0)
     speed_sigma: float = param(0.05, "std of a speed measurement", "rad/s", gt=0)
     accel_psd: float = param(2.0, "process noise: white wheel-acceleration PSD", "(rad/s²)²/Hz", gt=0)
     use_speed: bool = param(True, "also use the driver's speed measurement (not only the angle)")

@@ -35,9 +35,11 @@ from firmware_py.timing import DeadlineClock, LoopStats
 
 #: telemetry columns: loop time, estimated state, torques sent, controller signals, true state (if known)
 SIGNAL_COLUMNS = tuple(f"sig{i}" for i in range(N_SIGNALS))
+#: per-cycle time [µs] of each phase of the step (the loop budget, measured in the loop)
+PHASE_COLUMNS = ("us_collect", "us_estimate", "us_control", "us_send")
 TELEMETRY_COLUMNS = (
     "t", "ex", "ey", "etheta", "evx", "evy", "eomega", "tau1", "tau2", "tau3", "fresh",
-    *SIGNAL_COLUMNS, "x", "y", "theta", "vx", "vy", "omega",
+    *SIGNAL_COLUMNS, "x", "y", "theta", "vx", "vy", "omega", *PHASE_COLUMNS,
 )
 _C = {c: i for i, c in enumerate(TELEMETRY_COLUMNS)}
 
@@ -123,7 +125,7 @@ class ControlLoop:
         row = self._row
         push = self.telemetry.push_row
         perf, mono = time.perf_counter, time.monotonic
-        o_sig, o_true = _C["sig0"], _C["x"]
+        o_sig, o_true, o_ph = _C["sig0"], _C["x"], _C["us_collect"]
         tau_cmd, tau_prev, last_fb_t, fb_age = self.tau_cmd, self.tau_prev, self.last_fb_t, self.fb_age
         angle_now = self.angle_now
         wall = time.time  # the clock of bus timestamps (python-can: kernel or send time, time.time() base)
@@ -151,6 +153,7 @@ class ControlLoop:
                     late = 0.0
                     t_wake = perf()
                     group.collect(mono() + wait_s)
+                t_collected = perf()
                 t = k * Ts
                 if k >= n and safety.running:
                     safety.finish(t)  # end of the horizon: orderly stop
@@ -184,7 +187,9 @@ class ControlLoop:
                         age = t_now - fb.stamp[i]
                         angle_now[i] = fb.angle[i] + fb.speed[i] * age if 0.0 <= age < 0.05 else fb.angle[i]
                     est.update(t_now - t_est0, angle_now, fb.speed, tau_prev, fresh)
+                t_estimated = perf()
                 tau = ctrl.step(t, est.x1, est.x2)
+                t_controlled = perf()
                 if safety.check(t, fb_age, fb.axis_error, ctrl.breach, ctrl.breach_reason, est.x1, est.x2):
                     safety.clamp(tau, tau_cmd)  # second line of defence, whatever the controller said
                 else:
@@ -205,6 +210,10 @@ class ControlLoop:
                 row[7:10] = tau_cmd
                 row[10] = fresh.sum()
                 row[o_sig : o_sig + N_SIGNALS] = ctrl.signals
+                row[o_ph] = 1e6 * (t_collected - t_wake)
+                row[o_ph + 1] = 1e6 * (t_estimated - t_collected)
+                row[o_ph + 2] = 1e6 * (t_controlled - t_estimated)
+                row[o_ph + 3] = 1e6 * (t_done - t_controlled)  # safety check + clamp + send
                 push(row)
                 if deadline is None:
                     stats.record(t_done - t_wake, late)

@@ -164,8 +164,13 @@ class PlantSimulator:
             if self.started:
                 if t_start is None:
                     t_start = wall
+                # integrate to this very moment (whole periods, then the remainder), so that the frames sent
+                # now carry the state at their send time, which is their bus timestamp
                 while self.t + self.Ts <= wall - t_start:
                     self.advance(self.Ts)
+                rest = wall - t_start - self.t
+                if rest > 1e-7:
+                    self.advance(rest)
             em.tick(wall)
 
     def _handle_queued(self, now: float) -> None:

@@ -80,7 +80,7 @@ def make_estimator(cfg: Config) -> StateEstimator:
     # the motor group hands over multi-turn wheel angles (it unwraps DJI's 13-bit rotor angle)
     wheels = WheelStateEstimator(
         p, encoder_cpr=e.encoder_cpr, gear_ratio=cfg.motors.drives().gear_ratio[0], wrapped_angle=False,
-        speed_sigma=e.speed_sigma, accel_psd=e.accel_psd,
+        speed_sigma=e.speed_sigma, accel_psd=e.accel_psd, angle_sigma=e.angle_sigma or None,
     )
     return StateEstimator(p, wheels)
 
@@ -118,13 +118,11 @@ def run_hil(cfg: Config, o: HILOptions) -> tuple[dict[str, Any], int]:
         faults = FaultInjector(load_faults(o.faults), seed=cfg.hil.seed)
 
     with contextlib.ExitStack() as stack:
-        hub = None
         port = o.port if o.port is not None else cfg.bus.port
         if cfg.bus.interface == "socketcand":
-            from hil.socketcand_hub import SocketcandHub
-
-            hub = stack.enter_context(SocketcandHub(host="127.0.0.1", port=0 if port is None else port))
-            port = hub.port
+            # the hub in a process of its own, as socketcand would be: its threads do not share our GIL
+            hub, port = _start_hub(o.port if o.port is not None else 0)
+            stack.callback(_end_process, hub)
         bus_kw: dict[str, Any] = {"host": "127.0.0.1", "port": port} if cfg.bus.interface == "socketcand" else {}
         lockstep_in_process = in_process and cfg.loop.clock == "lockstep"
         if lockstep_in_process:
@@ -237,6 +235,18 @@ def _wait_ready(group: MotorGroup, timeout: float, proc: subprocess.Popen[bytes]
     return False
 
 
+def _start_hub(port: int) -> tuple[subprocess.Popen[bytes], int]:
+    """Start ``python -m hil.socketcand_hub`` on 127.0.0.1 and return it with the port it listens on."""
+    proc = subprocess.Popen([sys.executable, "-m", "hil.socketcand_hub", "--host", "127.0.0.1", "--port", str(port)],
+                            stdout=subprocess.PIPE, stderr=subprocess.DEVNULL)
+    assert proc.stdout is not None
+    line = proc.stdout.readline().decode(errors="replace").strip()  # "socketcand hub listening on HOST:PORT"
+    if "listening on" not in line:
+        _end_process(proc)
+        raise HILSetupError(f"the socketcand hub did not start (port {port} in use?): {line!r}")
+    return proc, int(line.rsplit(":", 1)[1])
+
+
 def _stop_logging(notifier: can.Notifier, writer: can.Listener) -> None:
     """Stop the CAN log once (idempotent: called on the normal path and again on every exit path)."""
     if getattr(writer, "_omr_stopped", False):
@@ -288,6 +298,11 @@ def _outputs(cfg: Config, o: HILOptions, name: str, res: LoopResult, hist: np.nd
     c = cfg.constraints
     m = run_metrics(name, t, x1, x2, s("x1d"), tau, s("v"), c.kc1, c.kc2, c.tau_min, c.tau_max, cfg.sim.Ts)
     m["loop"] = res.timing
+    ph = tel[:, _C["us_collect"] : _C["us_collect"] + 4]
+    m["loop"]["phase_us"] = {
+        name[3:]: {"p50": float(np.percentile(ph[:, j], 50)), "p99": float(np.percentile(ph[:, j], 99))}
+        for j, name in enumerate(("us_collect", "us_estimate", "us_control", "us_send"))
+    } if len(ph) else {}
     m["loop"]["clock"] = cfg.loop.clock
     m["loop"]["wall_s"] = wall
     dur = max(len(t) * cfg.sim.Ts if cfg.loop.clock == "lockstep" else wall, 1e-9)

@@ -503,8 +503,7 @@ def test_abrupt_disconnects_do_not_break_the_hub(hub: SocketcandHub, caplog: pyt
         try:
             child.expect("JOINED")
             # a python-can client in this process that goes away with frames queued for it
-            gone = can.Bus(interface="socketcand", host="127.0.0.1", port=hub.port, channel="can0",
-                           ignore_config=True)  # fmt: skip
+            gone = can.Bus(interface="socketcand", host="127.0.0.1", port=hub.port, channel="can0", ignore_config=True)
             assert hub.wait_for_receivers("can0", 5, timeout=TIMEOUT)
             for i in range(200):
                 a.send(can.Message(arbitration_id=0x100, is_extended_id=False, data=i.to_bytes(2, "big")))
@@ -540,8 +539,11 @@ def test_a_client_that_stops_reading_loses_frames_but_does_not_stall_the_bus() -
             seen = 0
             for first in range(0, n, chunk):  # b reads as it goes, so b never falls a chunk behind
                 count = min(chunk, n - first)
-                a.send("".join(f"< send 200 4 {i >> 24} {i >> 16 & 255:x} {i >> 8 & 255:x} {i & 255:x} >"
-                               for i in range(first, first + count)))  # fmt: skip
+                commands = (
+                    f"< send 200 4 {' '.join(f'{x:x}' for x in i.to_bytes(4, 'big'))} >"
+                    for i in range(first, first + count)
+                )
+                a.send("".join(commands))
                 for i in range(first, first + count):
                     element = b.element()
                     assert element.endswith(f" {i:08X} >"), element

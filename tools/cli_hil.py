@@ -82,6 +82,9 @@ def cmd_hil(a: argparse.Namespace) -> int:
     print(f"loop: {lp['clock']} {lp['rate_hz']:.0f} Hz, {lp['deadline_misses']} deadline misses, "
           f"jitter p50/p99 {lp['jitter_us']['p50']:.0f}/{lp['jitter_us']['p99']:.0f} µs, "
           f"step p50/p99 {lp['step_us']['p50']:.0f}/{lp['step_us']['p99']:.0f} µs")
+    if lp.get("phase_us"):
+        print("step phases p50/p99 µs: " + ", ".join(f"{k} {v['p50']:.0f}/{v['p99']:.0f}"
+                                                     for k, v in lp["phase_us"].items()))
     print(f"can: {cn['protocol']} on {cn['interface']}: tx {cn['tx']}, rx {cn['rx']}, dropped {cn['dropped']}, "
           f"rejected {cn['rejected']}, bus load {100 * cn['bus_load']:.1f} %")
     print("estimator: velocity rms error " + ", ".join(f"{1000 * v:.2f}" for v in es["velocity_rms_error"])
