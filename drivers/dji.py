@@ -129,6 +129,9 @@ class DJIProtocol(MotorProtocol):
         The command scale: ±full_scale_raw ↔ ±full_scale_current_A (C620: 16384 ↔ 20 A).
     current_limit_A : float or None
         Clamp commands to ±this [A] (default: the full scale).
+    speed_aided_unwrap : bool
+        Use the reported speed and bus timestamps to count whole turns lost in a feedback gap (default);
+        off, the shortest-way rule alone (exact while the rotor turns < ½ rev between frames).
     """
 
     name = "dji"
@@ -138,8 +141,12 @@ class DJIProtocol(MotorProtocol):
         full_scale_raw: int = C620_FULL_SCALE_RAW,
         full_scale_current_A: float = C620_FULL_SCALE_A,
         current_limit_A: float | None = None,
+        speed_aided_unwrap: bool = True,
     ) -> None:
         super().__init__()
+        #: recover whole rotor turns hidden by a feedback gap from the reported speed and the frames' bus
+        #: timestamps; only valid where those timestamps are the drive's clock (not in a lockstep simulation)
+        self.speed_aided_unwrap = bool(speed_aided_unwrap)
         if not (isinstance(full_scale_raw, int) and 0 < full_scale_raw <= 32767):
             raise ProtocolConfigError(f"dji: full_scale_raw must be an int in 1..32767, got {full_scale_raw!r}")
         if not (math.isfinite(full_scale_current_A) and full_scale_current_A > 0.0):
@@ -242,7 +249,7 @@ class DJIProtocol(MotorProtocol):
             elif d <= -ANGLE_COUNTS // 2:
                 d += ANGLE_COUNTS
             dt = t - self._prev_t[i]
-            if 0.0 < dt < _SPEED_AIDED_MAX_GAP_S:
+            if self.speed_aided_unwrap and 0.0 < dt < _SPEED_AIDED_MAX_GAP_S:
                 # whole turns missed during a gap: the mean reported speed says how far the rotor went
                 expected = (rpm + self._prev_rpm[i]) * (ANGLE_COUNTS / 120.0) * dt
                 d += ANGLE_COUNTS * round((expected - d) / ANGLE_COUNTS)

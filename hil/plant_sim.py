@@ -77,6 +77,7 @@ class PlantSimulator:
         )
         self.t = 0.0
         self.steps = 0
+        self.lockstep = lockstep
         #: the experiment starts with the first torque command on the bus (the controller's start-up):
         #: until then a realtime plant stands at its initial state instead of coasting away
         self.started = False
@@ -93,6 +94,8 @@ class PlantSimulator:
 
     def set_wheel_torques(self, t0: float, t1: float, t2: float) -> None:
         self.tau[0], self.tau[1], self.tau[2] = t0, t1, t2
+        if self.lockstep:
+            self.started = True  # lockstep: the first non-zero torque starts the experiment's clock
 
     # Integration --------------------------------------------------------------------------------------
     def advance(self, dt: float) -> None:
@@ -113,33 +116,36 @@ class PlantSimulator:
         em.feedback_now(self.t)
 
     def lockstep_serve(self, expected_frames: int, stop: threading.Event, timeout: float = 5.0) -> None:
-        """Cross-process lockstep: wait for each cycle's torque commands, then run :meth:`lockstep_cycle`.
+        """Cross-process lockstep: wait for each cycle's torque commands, then run one control period.
 
         A cycle completes when ``expected_frames`` torque frames arrived (or after ``timeout`` s of silence,
-        when the plant advances anyway, as the real robot's time would).
+        when the drivers' time moves on anyway). The drivers' clock (heartbeats, watchdog) advances every
+        cycle; the robot's dynamics only from the first non-zero torque on, so the zero-torque cycles of the
+        controller's start-up leave it standing at its initial state.
         """
         em = self.emulator
         bus = em.bus
-        em.feedback_now(self.t)
+        drv_t = 0.0
+        em.tick(drv_t)
+        em.feedback_now(drv_t)
         while not stop.is_set():
             got = 0
             t_end = time.monotonic() + timeout
-            was_started = self.started
             while got < expected_frames and not stop.is_set():
                 msg = bus.recv(min(0.05, max(0.0, t_end - time.monotonic())))
                 if msg is None:
                     if time.monotonic() >= t_end:
                         break
                     continue
-                if em.handle(msg, self.t) and em.is_torque_command(msg):
+                if em.handle(msg, drv_t) and em.is_torque_command(msg):
                     got += 1
-                    self.started = True
             if stop.is_set():
                 break
-            if was_started:  # the start-up's zero torques do not advance the experiment's clock
+            if self.started:
                 self.advance(self.Ts)
-            em.tick(self.t)
-            em.feedback_now(self.t)
+            drv_t += self.Ts
+            em.tick(drv_t)
+            em.feedback_now(drv_t)
 
     def run_realtime(self, stop: threading.Event, duration: float | None = None, rate_hz: float | None = None) -> None:
         """Wall-clock plant: every period handle frames, integrate to now, send what is due.

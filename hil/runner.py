@@ -14,11 +14,9 @@ A third bus on the same channel listens to everything for the CAN log (python-ca
 from __future__ import annotations
 
 import contextlib
-import os
 import signal
 import subprocess
 import sys
-import tempfile
 import threading
 import time
 import uuid
@@ -40,15 +38,13 @@ from firmware_py.estimator import StateEstimator, WheelStateEstimator
 from firmware_py.loop import TELEMETRY_COLUMNS, ControlLoop, LoopResult
 from firmware_py.metrics import TRACE_COLUMNS, run_metrics, write_metrics, write_trace
 from firmware_py.safety import SafetySupervisor, install_signal_handlers
+from firmware_py.timing import realtime_setup, realtime_teardown
+from hil.errors import HILSetupError
 from hil.plant_sim import PlantSimulator, wheel_configs
 from hil.sim import EXTRA_COLUMNS, true_drift
 
 _C = {c: i for i, c in enumerate(TELEMETRY_COLUMNS)}
 _SIG0 = _C["sig0"]
-
-
-class HILSetupError(Exception):
-    """The HIL could not be set up (bus, plant process, drivers not ready): exit 1 with this message."""
 
 
 @dataclass
@@ -64,6 +60,8 @@ class HILOptions:
     figures: bool = True
     log_format: str = "blf"
     port: int | None = None
+    #: the real robot (``omr run``): no plant, the drives are on ``bus``; real-time measures applied
+    robot: bool = False
 
 
 def effective_config(cfg: Config, o: HILOptions) -> Config:
@@ -89,7 +87,10 @@ def _plant_command(cfg_path: Path, cfg: Config, o: HILOptions, log_path: Path, d
                    port: int | None) -> list[str]:
     cmd = [sys.executable, "-m", "firmware_py", "plant", "--config", str(cfg_path), "--bus", cfg.bus.interface,
            "--channel", cfg.bus.channel, "--protocol", cfg.motors.protocol, "--clock", cfg.loop.clock,
-           "--duration", f"{duration + 5.0:g}", "--log", str(log_path)]
+           # a safety net only (the runner ends the plant with SIGTERM): lockstep may run far slower than
+           # real time (under UML), a realtime plant starts before the loop does
+           "--duration", f"{(3600.0 + 100.0 * duration) if cfg.loop.clock == 'lockstep' else duration + 60.0:g}",
+           "--log", str(log_path)]
     if port is not None:
         cmd += ["--port", str(port)]
     if o.faults is not None:
@@ -104,7 +105,7 @@ def run_hil(cfg: Config, o: HILOptions) -> tuple[dict[str, Any], int]:
     out = o.out / o.controller
     out.mkdir(parents=True, exist_ok=True)
     protocol_name = cfg.motors.protocol
-    in_process = cfg.bus.interface == "virtual"
+    in_process = cfg.bus.interface == "virtual" and not o.robot
     channel = cfg.bus.channel if not in_process else (o.channel or f"omr-hil-{uuid.uuid4().hex[:8]}")
     ctrl = make_controller(o.controller, cfg)
     c = cfg.constraints
@@ -139,7 +140,9 @@ def run_hil(cfg: Config, o: HILOptions) -> tuple[dict[str, Any], int]:
         plant_stop = threading.Event()
         proc: subprocess.Popen[bytes] | None = None
         plant_log = out / "plant_log.npz"
-        if in_process:
+        if o.robot:
+            pass
+        elif in_process:
             plant_bus = stack.enter_context(open_bus("virtual", channel, **bus_kw))
             plant = PlantSimulator(cfg, plant_bus, protocol_name, frame_hook=faults.hook if faults else None,
                                    lockstep=cfg.loop.clock == "lockstep")
@@ -153,7 +156,9 @@ def run_hil(cfg: Config, o: HILOptions) -> tuple[dict[str, Any], int]:
             proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=open(out / "plant.stderr", "wb"))
             stack.callback(_end_process, proc)
 
-        group = MotorGroup(robot_bus, get_protocol(protocol_name), wheel_configs(cfg))
+        # in lockstep across processes the bus timestamps are wall time, not the plant's: no timing heuristics
+        proto_opts = {"speed_aided_unwrap": cfg.loop.clock == "realtime"} if protocol_name == "dji" else {}
+        group = MotorGroup(robot_bus, get_protocol(protocol_name, **proto_opts), wheel_configs(cfg))
         # start-up: drivers to closed loop; every configured node must answer
         if plant is not None:
             group.startup()
@@ -168,14 +173,19 @@ def run_hil(cfg: Config, o: HILOptions) -> tuple[dict[str, Any], int]:
                 plant.emulator.tick(j * cfg.sim.Ts)
                 group.collect(time.monotonic() + 0.002)
         else:
-            ready = _wait_ready(group, timeout=20.0, proc=proc)
+            # a plant process imports and starts (slow under UML); a real robot's drives answer at once
+            ready = _wait_ready(group, timeout=cfg.safety.startup_timeout_s if o.robot else 60.0, proc=proc,
+                                lockstep=cfg.loop.clock == "lockstep")
         problems = safety.startup_check(_nodes_seen(group), [group.protocol.wheel_ready(group.feedback, i)
                                                               for i in range(3)])
         if not ready or problems:
             group.stop()
             raise HILSetupError("drives not ready: " + "; ".join(problems or ["no feedback from the plant"]))
         group.reset_counters()
-        group.reset_decoding()  # the run starts now: no unwrapping across the start-up pause
+        if plant is None and cfg.loop.clock == "lockstep":
+            # lockstep across processes: each cycle collects the plant's answer to the previous command, so
+            # the first cycle needs one zero-torque command before it (it does not start the robot moving)
+            group.send_torques((0.0, 0.0, 0.0))
 
         after_send = None
         if plant is not None and cfg.loop.clock == "lockstep":
@@ -189,12 +199,21 @@ def run_hil(cfg: Config, o: HILOptions) -> tuple[dict[str, Any], int]:
         loop = ControlLoop(cfg, ctrl, group, est, safety, cfg.loop.clock, after_send=after_send,
                            true_state=(plant.true_state if plant is not None and after_send else None))
         restore = install_signal_handlers(safety)
+        rt_report: list[str] = []
+        if o.robot:
+            lc = cfg.loop
+            rt_report = realtime_setup(sched_fifo=lc.sched_fifo, priority=lc.priority, mlockall=lc.mlockall,
+                                       cpus=list(lc.cpus) or None, gc_freeze=False)
+            for line in rt_report:
+                print(f"omr run: {line}", file=sys.stderr)
         try:
             w0 = time.perf_counter()
             res = loop.run(duration)
             wall = time.perf_counter() - w0
         finally:
             restore()
+            if rt_report:
+                realtime_teardown()
             group.stop()
             plant_stop.set()
             if plant_thread is not None:
@@ -224,14 +243,29 @@ def _nodes_seen(group: MotorGroup) -> list[bool]:
     return [bool(fb.motion_count[i] > 0 or np.isfinite(fb.status_stamp[i])) for i in range(group.n_wheels)]
 
 
-def _wait_ready(group: MotorGroup, timeout: float, proc: subprocess.Popen[bytes] | None) -> bool:
-    """Cross-process start-up: repeat the start-up frames until the drives report ready."""
+def _wait_ready(group: MotorGroup, timeout: float, proc: subprocess.Popen[bytes] | None,
+                lockstep: bool = False) -> bool:
+    """Cross-process / robot start-up: the start-up frames, then wait until every drive is ready and has sent
+    motion feedback. In lockstep the plant's time moves only with commands, so zero-torque cycles are sent
+    meanwhile (they do not move the robot)."""
     end = time.monotonic() + timeout
+    zeros = (0.0, 0.0, 0.0)
+    group.startup()
+    next_startup = time.monotonic() + 1.0
     while time.monotonic() < end:
         if proc is not None and proc.poll() is not None:
-            raise HILSetupError(f"the plant process exited with code {proc.returncode} during start-up")
-        if group.startup(timeout=0.5):
+            raise HILSetupError(f"the plant process exited with code {proc.returncode} during start-up "
+                                "(see plant.stderr in the output folder)")
+        if lockstep:
+            group.send_torques(zeros)
+            group.collect(time.monotonic() + 0.2)
+        else:
+            group.poll(0.01)
+        if group.ready() and all(group.feedback.motion_count > 0):
             return True
+        if time.monotonic() >= next_startup:  # a drive that missed the start-up frames gets them again
+            group.startup()
+            next_startup = time.monotonic() + 1.0
     return False
 
 
@@ -311,6 +345,7 @@ def _outputs(cfg: Config, o: HILOptions, name: str, res: LoopResult, hist: np.nd
         "tx": group.tx, "rx": group.rx, "dropped": group.dropped, "rejected": group.rejected,
         "bus_load": (group.tx + group.rx) * bits / (cfg.bus.bitrate * dur),
         "protocol": cfg.motors.protocol, "interface": cfg.bus.interface,
+        "kernel_filters": group.kernel_filters,
     }
     err_v = est[:, 3:] - x2
     err_p = est[:, :3] - x1
@@ -331,54 +366,8 @@ def _outputs(cfg: Config, o: HILOptions, name: str, res: LoopResult, hist: np.nd
     return m, table
 
 
-def run_plant(cfg: Config, bus_kind: str, channel: str, protocol: str, clock: str, duration: float,
-              faults_path: Path | None, log: Path | None, port: int | None) -> int:
-    """``omr plant``: the plant simulator alone, answering on the bus until duration or SIGTERM."""
-    faults = None
-    if faults_path is not None:
-        from hil.faults import FaultInjector, load_faults
-
-        faults = FaultInjector(load_faults(faults_path), seed=cfg.hil.seed)
-    stop = threading.Event()
-
-    def on_signal(signum: int, frame: Any) -> None:
-        stop.set()
-
-    old = {s: signal.signal(s, on_signal) for s in (signal.SIGINT, signal.SIGTERM)}
-    kw: dict[str, Any] = {"host": "127.0.0.1", "port": port or cfg.bus.port} if bus_kind == "socketcand" else {}
-    try:
-        with open_bus(bus_kind, channel, **kw) as bus:
-            plant = PlantSimulator(cfg, bus, protocol, frame_hook=faults.hook if faults else None,
-                                   lockstep=clock == "lockstep")
-            plant.record = log is not None
-            if faults is not None:
-                faults.attach(plant)
-            timer = threading.Timer(duration, stop.set)
-            timer.daemon = True
-            timer.start()
-            try:
-                if clock == "lockstep":
-                    plant.lockstep_serve(expected_frames=_torque_frames(protocol), stop=stop)
-                else:
-                    plant.run_realtime(stop, duration)
-            finally:
-                timer.cancel()
-                if log is not None:
-                    hist = np.array(plant.history) if plant.history else np.zeros((0, 10))
-                    tmp = Path(tempfile.mkstemp(dir=log.parent, suffix=".npz")[1])
-                    np.savez(tmp, history=hist)
-                    os.replace(tmp, log)
-    finally:
-        for s_, h in old.items():
-            signal.signal(s_, h)
-    return 0
-
-
-def _torque_frames(protocol: str) -> int:
-    """Torque command frames per control cycle (3 ODrive Set_Input_Torque, 1 DJI 0x200)."""
-    p = get_protocol(protocol)
-    from drivers.wheel import WheelConfig
-
-    p.configure([WheelConfig(node_id=i + (0 if protocol == "odrive" else 1), torque_constant=0.0156)
-                 for i in range(3)])
-    return len(p.torque_messages([0.0, 0.0, 0.0]))
+def run_robot(cfg: Config, controller: str, duration: float | None, out: Path) -> tuple[dict[str, Any], int]:
+    """``omr run``: the controller on the real robot's bus (``bus:`` section, socketcan on the robot)."""
+    o = HILOptions(controller=controller, bus=cfg.bus.interface, channel=cfg.bus.channel, clock="realtime",
+                   duration=duration, out=out, figures=False, robot=True)
+    return run_hil(cfg, o)

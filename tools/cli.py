@@ -8,7 +8,9 @@ import sys
 from collections.abc import Sequence
 from pathlib import Path
 
+from drivers.bus import BusOpenError
 from firmware_py.schema import ConfigError
+from hil.errors import HILSetupError
 
 CONTROLLER_NAMES = ("blf-dsc", "quadratic-dsc", "pd")
 
@@ -148,6 +150,12 @@ def main(argv: Sequence[str] | None = None) -> int:
     except UsageError as e:
         print(f"omr: {e}", file=sys.stderr)
         return 2
+    except BusOpenError as e:  # the bus named by config/arguments cannot be opened: say how to fix it
+        print(f"omr {a.cmd}: {e}", file=sys.stderr)
+        return 2
+    except HILSetupError as e:  # drives absent / not ready: the run could not start
+        print(f"omr {a.cmd}: {e}", file=sys.stderr)
+        return 1
     except KeyboardInterrupt:
         print("omr: interrupted", file=sys.stderr)
         return 1

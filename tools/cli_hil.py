@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import sys
 from pathlib import Path
 from typing import Any
 
@@ -63,7 +62,7 @@ def _check_faults(path: Path | None) -> None:
 
 def cmd_hil(a: argparse.Namespace) -> int:
     from firmware_py.config import load_config
-    from hil.runner import HILOptions, HILSetupError, run_hil
+    from hil.runner import HILOptions, run_hil
     from tools.cli import summary_table
 
     _duration(a.duration)
@@ -72,11 +71,7 @@ def cmd_hil(a: argparse.Namespace) -> int:
     o = HILOptions(controller=a.controller, bus=a.bus, channel=a.channel, protocol=a.protocol, clock=a.clock,
                    duration=a.duration, faults=a.faults, out=a.out, figures=not a.no_figures,
                    log_format=a.log_format, port=a.port)
-    try:
-        m, rc = run_hil(cfg, o)
-    except HILSetupError as e:
-        print(f"omr hil: {e}", file=sys.stderr)
-        return 1
+    m, rc = run_hil(cfg, o)
     print(summary_table([m]))
     lp, cn, es, sf = m["loop"], m["can"], m["estimator"], m["safety"]
     print(f"loop: {lp['clock']} {lp['rate_hz']:.0f} Hz, {lp['deadline_misses']} deadline misses, "
@@ -97,7 +92,7 @@ def cmd_hil(a: argparse.Namespace) -> int:
 
 def cmd_plant(a: argparse.Namespace) -> int:
     from firmware_py.config import load_config
-    from hil.runner import run_plant
+    from hil.plant_process import run_plant
 
     _duration(a.duration)
     cfg = load_config(a.config)
@@ -108,15 +103,11 @@ def cmd_plant(a: argparse.Namespace) -> int:
 
 def cmd_run(a: argparse.Namespace) -> int:
     from firmware_py.config import load_config
-    from hil.runner import HILSetupError, run_robot
+    from hil.runner import run_robot
 
     _duration(a.duration)
     cfg = load_config(a.config)
-    try:
-        m, rc = run_robot(cfg, a.controller, a.duration, a.out)
-    except HILSetupError as e:
-        print(f"omr run: {e}", file=sys.stderr)
-        return 1
+    m, rc = run_robot(cfg, a.controller, a.duration, a.out)
     print(json.dumps(m["safety"]))
     return rc
 

@@ -1,0 +1,74 @@
+"""``omr plant``: the plant simulator alone, in its own process, answering on the bus as the motor drivers.
+
+Kept apart from the controller side (no estimator, no filterpy/scipy import): it starts fast, which matters
+under User-Mode Linux where imports are many times slower.
+"""
+
+from __future__ import annotations
+
+import os
+import signal
+import tempfile
+import threading
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from drivers.bus import open_bus
+from drivers.protocol import get_protocol
+from firmware_py.config import Config
+from hil.plant_sim import PlantSimulator
+
+
+def run_plant(cfg: Config, bus_kind: str, channel: str, protocol: str, clock: str, duration: float,
+              faults_path: Path | None, log: Path | None, port: int | None) -> int:
+    """``omr plant``: the plant simulator alone, answering on the bus until duration or SIGTERM."""
+    faults = None
+    if faults_path is not None:
+        from hil.faults import FaultInjector, load_faults
+
+        faults = FaultInjector(load_faults(faults_path), seed=cfg.hil.seed)
+    stop = threading.Event()
+
+    def on_signal(signum: int, frame: Any) -> None:
+        stop.set()
+
+    old = {s: signal.signal(s, on_signal) for s in (signal.SIGINT, signal.SIGTERM)}
+    kw: dict[str, Any] = {"host": "127.0.0.1", "port": port or cfg.bus.port} if bus_kind == "socketcand" else {}
+    try:
+        with open_bus(bus_kind, channel, **kw) as bus:
+            plant = PlantSimulator(cfg, bus, protocol, frame_hook=faults.hook if faults else None,
+                                   lockstep=clock == "lockstep")
+            plant.record = log is not None
+            if faults is not None:
+                faults.attach(plant)
+            timer = threading.Timer(duration, stop.set)
+            timer.daemon = True
+            timer.start()
+            try:
+                if clock == "lockstep":
+                    plant.lockstep_serve(expected_frames=_torque_frames(protocol), stop=stop)
+                else:
+                    plant.run_realtime(stop, duration)
+            finally:
+                timer.cancel()
+                if log is not None:
+                    hist = np.array(plant.history) if plant.history else np.zeros((0, 10))
+                    tmp = Path(tempfile.mkstemp(dir=log.parent, suffix=".npz")[1])
+                    np.savez(tmp, history=hist)
+                    os.replace(tmp, log)
+    finally:
+        for s_, h in old.items():
+            signal.signal(s_, h)
+    return 0
+
+
+def _torque_frames(protocol: str) -> int:
+    """Torque command frames per control cycle (3 ODrive Set_Input_Torque, 1 DJI 0x200)."""
+    p = get_protocol(protocol)
+    from drivers.wheel import WheelConfig
+
+    p.configure([WheelConfig(node_id=i + (0 if protocol == "odrive" else 1), torque_constant=0.0156)
+                 for i in range(3)])
+    return len(p.torque_messages([0.0, 0.0, 0.0]))
