@@ -106,7 +106,9 @@ def run_hil(cfg: Config, o: HILOptions) -> tuple[dict[str, Any], int]:
     out.mkdir(parents=True, exist_ok=True)
     protocol_name = cfg.motors.protocol
     in_process = cfg.bus.interface == "virtual" and not o.robot
-    channel = cfg.bus.channel if not in_process else (o.channel or f"omr-hil-{uuid.uuid4().hex[:8]}")
+    # the name must not end in digits: python-can's BLF writer takes a trailing number as the channel (u16) and
+    # its Notifier thread dies on e.g. "omr-hil-fc067378" (struct.error) — the CAN log would stop silently
+    channel = cfg.bus.channel if not in_process else (o.channel or f"omr-hil-{uuid.uuid4().hex[:8]}-v")
     ctrl = make_controller(o.controller, cfg)
     c = cfg.constraints
     safety = SafetySupervisor(cfg.safety, c.kc1, c.kc2, c.tau_min, c.tau_max,
@@ -256,11 +258,15 @@ def _wait_ready(group: MotorGroup, timeout: float, proc: subprocess.Popen[bytes]
         if proc is not None and proc.poll() is not None:
             raise HILSetupError(f"the plant process exited with code {proc.returncode} during start-up "
                                 "(see plant.stderr in the output folder)")
+        # zero-torque commands meanwhile: in lockstep they move the plant's clock, in realtime they feed the
+        # drives' CAN watchdog (an ODrive trips to IDLE after watchdog_timeout without a command)
+        group.send_torques(zeros)
         if lockstep:
-            group.send_torques(zeros)
             group.collect(time.monotonic() + 0.2)
         else:
-            group.poll(0.01)
+            t_poll = time.monotonic() + 0.01
+            while time.monotonic() < t_poll:
+                group.poll(0.002)
         if group.ready() and all(group.feedback.motion_count > 0):
             return True
         if time.monotonic() >= next_startup:  # a drive that missed the start-up frames gets them again

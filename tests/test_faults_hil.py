@@ -83,12 +83,16 @@ def fault_time(scenario: str) -> float:
     raise AssertionError(f"{scenario}: no time-triggered fault")
 
 
-def odrive_commands(folder: Path) -> list[tuple[int, float, int, int, float | int]]:
-    """The controller's ODrive commands in the CAN log, in log (= bus) order: (index, timestamp, node, cmd, value)."""
+def odrive_commands(folder: Path, nodes=(0, 1, 2)) -> list[tuple[int, float, int, int, float | int]]:
+    """The controller's ODrive commands in the CAN log, in log (= bus) order: (index, timestamp, node, cmd, value).
+
+    Only the configured nodes (paper config: 0, 1, 2): malformed-frames puts garbage with other nodes' command
+    ids on the bus (its unknown-id kind), which is not the controller's.
+    """
     out = []
     for k, msg in enumerate(can.LogReader(str(folder / "can.blf"))):
         node, cmd = msg.arbitration_id >> 5, msg.arbitration_id & 0x1F
-        if msg.is_error_frame or msg.is_remote_frame or len(msg.data) != 8:
+        if msg.is_error_frame or msg.is_remote_frame or len(msg.data) != 8 or node not in nodes:
             continue
         if cmd == od.SET_INPUT_TORQUE:
             out.append((k, msg.timestamp, node, cmd, od.decode_input_torque(msg.data)))
@@ -134,8 +138,11 @@ def test_scenario_completes_within_constraints(cfg, runs, scenario: str, protoco
             assert e <= 1.25 * b, (scenario, m["final_rms_error"], base["final_rms_error"])
     if protocol == "odrive":
         # and every torque command on the bus within ±tau_max (gear ratio 1 in the paper config)
-        tau = np.array([v for _, _, _, cmd, v in odrive_commands(folder) if cmd == od.SET_INPUT_TORQUE])
-        assert len(tau) >= 3 * m["steps"] and np.all(np.abs(tau) <= max(cfg.constraints.tau_max) + 1e-6)
+        nodes = cfg.motors.drives().node_ids
+        tau = np.array([v for _, _, _, cmd, v in odrive_commands(folder, nodes) if cmd == od.SET_INPUT_TORQUE])
+        # the log is complete: one Set_Input_Torque per axis per cycle at least (a dead log writer gives fewer)
+        assert len(tau) >= 3 * m["steps"], len(tau)
+        assert np.all(np.abs(tau) <= max(cfg.constraints.tau_max) + 1e-6), np.abs(tau).max()
 
 
 def test_feedback_loss_loses_a_fifth_of_the_feedback(cfg, runs) -> None:
@@ -234,7 +241,7 @@ def test_safe_stop_sends_only_zero_torque_then_idle(cfg, runs, scenario: str) ->
     t_stop = m["safety"]["stop_time_s"]
     Ts = cfg.sim.Ts
     nodes = list(cfg.motors.drives().node_ids)  # 0, 1, 2
-    cmds = odrive_commands(folder)
+    cmds = odrive_commands(folder, nodes)
     torques = [c for c in cmds if c[3] == od.SET_INPUT_TORQUE]
     # lockstep: the log's timestamps are simulated time; the first frame stamped at the stop cycle starts the
     # stop. Frames after it are taken in log order (the final stop frames of MotorGroup.stop carry no simulated
@@ -242,6 +249,7 @@ def test_safe_stop_sends_only_zero_torque_then_idle(cfg, runs, scenario: str) ->
     first = next(k for k, ts, _, _, _ in torques if ts >= t_stop - 1e-6)
     before = [v for k, ts, _, _, v in torques if k < first and ts >= t_stop - 10 * Ts]
     after = [(ts, node, v) for k, ts, node, _, v in torques if k >= first]
+    assert len(torques) >= 3 * m["steps"]  # the log is complete (one torque per axis per cycle at least)
     assert any(abs(v) > 1e-3 for v in before)  # the robot was being driven right up to the stop
     assert after and all(v == 0.0 for _, _, v in after), [a for a in after if a[2] != 0.0][:5]
     for n in nodes:
@@ -265,3 +273,18 @@ def test_lockstep_log_timestamps_are_simulated_time(runs) -> None:
     _, _, folder = runs.get("bus-silence")
     ts = np.array([msg.timestamp for msg in can.LogReader(str(folder / "can.blf"))])
     assert np.all(np.diff(ts) >= 0.0), np.flatnonzero(np.diff(ts) < 0.0)[:5]
+
+
+@pytest.mark.xfail(
+    strict=True,
+    reason="known bug (remaining edge of the fix in hil.runner): python-can's BLF writer parses a trailing number "
+    "of the channel name as a u16 channel; with `--bus virtual --channel NAME99999` its Notifier thread dies "
+    "(struct.error) and the CAN log stops silently. The runner's own random channel names no longer end in "
+    "digits. Remove this mark when the log writer is made independent of the channel name.",
+)
+def test_can_log_is_complete_whatever_the_virtual_channel_name(cfg, tmp_path) -> None:
+    m, rc = run_hil(cfg, HILOptions(bus="virtual", channel="omr-test-99999", clock="lockstep", duration=0.3,
+                                    out=tmp_path, figures=False))
+    assert rc == 0
+    tau = [c for c in odrive_commands(tmp_path / "blf-dsc") if c[3] == od.SET_INPUT_TORQUE]
+    assert len(tau) >= 3 * m["steps"]

@@ -43,7 +43,6 @@ def time_blocks(cfg, X2: np.ndarray, reps: int) -> dict[str, float]:
     c = make_controller("blf-dsc", cfg)
     out: dict[str, float] = {}
     clock = time.perf_counter
-    alpha = [0.17, 0.105, 0.09]
     x2 = X2[len(X2) // 2].copy()
     s = np.array([0.1, -0.2, 0.05])
 
@@ -55,7 +54,14 @@ def time_blocks(cfg, X2: np.ndarray, reps: int) -> dict[str, float]:
             ts.append(clock() - t0)
         return float(np.median(ts) * 1e6)
 
-    out["differentiator (10 sub-steps × 3)"] = med(lambda: c.diff.update(alpha, cfg.sim.Ts))
+    k = [0]
+    alphas = ([0.17, 0.105, 0.09], [0.1702, 0.1049, 0.0901])  # a moving α: the sign branches alternate
+
+    def diff_step() -> None:
+        k[0] ^= 1
+        c.diff.update(alphas[k[0]], cfg.sim.Ts)
+
+    out["differentiator (10 sub-steps × 3)"] = med(diff_step)
     out["RBF basis S(x2)"] = med(lambda: c.net.basis(x2))
     out["RBF output Ŵᵀ S"] = med(c.net.output)
     out["adaptive law eq. 29"] = med(lambda: c.net.adapt(s, 1.0, 0.2, 1e-3))
