@@ -14,11 +14,9 @@ from dataclasses import dataclass, field, fields, is_dataclass
 from pathlib import Path
 from typing import Any
 
-import yaml
-
 from firmware_py.model import RobotParams
 from firmware_py.safety import SafetyConfig, safety_problems
-from firmware_py.schema import ConfigError, Vec3, param, parse_section, section
+from firmware_py.schema import ConfigError, Vec3, param, parse_section, read_yaml_mapping, section
 
 __all__ = ["Config", "ConfigError", "feasibility_problems", "load_config", "parse_config"]
 
@@ -432,21 +430,7 @@ def load_config(path: str | Path | None = None) -> Config:
     if path is None:
         path = default_config_path()
     path = Path(path)
-    try:
-        text = path.read_text(encoding="utf-8")
-    except OSError as e:
-        raise ConfigError([f"{path}: cannot read the config file ({e.strerror})"]) from None
-    try:
-        data = yaml.safe_load(text)
-    except yaml.YAMLError as e:
-        mark = getattr(e, "problem_mark", None)
-        where = f" at line {mark.line + 1}, column {mark.column + 1}" if mark is not None else ""
-        problem = getattr(e, "problem", None) or str(e).splitlines()[0]
-        raise ConfigError([f"{path}: malformed YAML{where}: {problem}"]) from None
-    if data is None:
-        data = {}
-    if not isinstance(data, dict):
-        raise ConfigError([f"{path}: the top level must be a mapping of sections, got {type(data).__name__}"])
+    data = read_yaml_mapping(path, "config file")
     return parse_config(data, source=str(path))
 
 

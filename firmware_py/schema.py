@@ -19,6 +19,7 @@ import math
 import types
 import typing
 from collections.abc import Callable, Iterator
+from pathlib import Path
 from typing import Any, TypeVar
 
 #: a 3-vector (per axis or per wheel); YAML gives a list of three numbers or one number for all three.
@@ -164,6 +165,29 @@ def _convert_items(path: str, items: list[Any], elem: Any, meta: dict[str, Any],
             return None
         out.append(c)
     return tuple(out)
+
+
+def read_yaml_mapping(path: Path, what: str = "config file") -> dict[str, Any]:
+    """Read a YAML file whose top level is a mapping; ConfigError (naming the file, line and column) otherwise."""
+    import yaml
+
+    try:
+        text = path.read_text(encoding="utf-8")
+    except (OSError, UnicodeDecodeError) as e:
+        why = getattr(e, "strerror", None) or str(e)
+        raise ConfigError([f"{path}: cannot read the {what} ({why})"]) from None
+    try:
+        data = yaml.safe_load(text)
+    except yaml.YAMLError as e:
+        mark = getattr(e, "problem_mark", None)
+        where = f" at line {mark.line + 1}, column {mark.column + 1}" if mark is not None else ""
+        problem = getattr(e, "problem", None) or str(e).splitlines()[0]
+        raise ConfigError([f"{path}: malformed YAML{where}: {problem}"]) from None
+    if data is None:
+        data = {}
+    if not isinstance(data, dict):
+        raise ConfigError([f"{path}: the top level must be a mapping of sections, got {type(data).__name__}"])
+    return data
 
 
 T = TypeVar("T")

@@ -38,12 +38,11 @@ from pathlib import Path
 from typing import Any
 
 import can
-import yaml
 
 from drivers.protocol import REJECT_NODE, REJECT_UNKNOWN_ID, MotorProtocol, get_protocol
 from drivers.wheel import WheelConfig, WheelFeedback
 from firmware_py.safety import STOP_REASONS
-from firmware_py.schema import ConfigError, param, parse_section, section
+from firmware_py.schema import ConfigError, param, parse_section, read_yaml_mapping, section
 
 __all__ = [
     "MALFORMED_KINDS",
@@ -258,22 +257,7 @@ def parse_faults(data: Any, source: str = "<mapping>") -> FaultConfig:
 def load_faults(path: str | Path) -> FaultConfig:
     """Load a fault scenario YAML file; ConfigError naming the file and key path of every problem."""
     path = Path(path)
-    try:
-        text = path.read_text(encoding="utf-8")
-    except (OSError, UnicodeDecodeError) as e:
-        why = getattr(e, "strerror", None) or str(e)
-        raise ConfigError([f"{path}: cannot read the fault file ({why})"]) from None
-    try:
-        data = yaml.safe_load(text)
-    except yaml.YAMLError as e:
-        mark = getattr(e, "problem_mark", None)
-        where = f" at line {mark.line + 1}, column {mark.column + 1}" if mark is not None else ""
-        problem = getattr(e, "problem", None) or str(e).splitlines()[0]
-        raise ConfigError([f"{path}: malformed YAML{where}: {problem}"]) from None
-    if data is None:
-        data = {}
-    if not isinstance(data, dict):
-        raise ConfigError([f"{path}: the top level must be a mapping of sections, got {type(data).__name__}"])
+    data = read_yaml_mapping(path, "fault file")
     try:
         return parse_faults(data, str(path))
     except ConfigError as e:

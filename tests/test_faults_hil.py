@@ -282,6 +282,7 @@ def test_lockstep_log_timestamps_are_simulated_time(runs) -> None:
     "(struct.error) and the CAN log stops silently. The runner's own random channel names no longer end in "
     "digits. Remove this mark when the log writer is made independent of the channel name.",
 )
+@pytest.mark.filterwarnings("ignore::pytest.PytestUnhandledThreadExceptionWarning")
 def test_can_log_is_complete_whatever_the_virtual_channel_name(cfg, tmp_path) -> None:
     m, rc = run_hil(cfg, HILOptions(bus="virtual", channel="omr-test-99999", clock="lockstep", duration=0.3,
                                     out=tmp_path, figures=False))

@@ -8,6 +8,7 @@ limit, orderly outputs, timing statistics present — and a completed run where 
 
 from __future__ import annotations
 
+from dataclasses import replace
 from pathlib import Path
 
 import can
@@ -38,8 +39,11 @@ def _check_common(m: dict, folder: Path, rate: float) -> None:
 @pytest.mark.slow
 def test_cross_process_socketcand_realtime_run_completes(tmp_path):
     cfg = load_config(ODRIVE_500)
+    # three processes (controller, hub, plant) on 2 shared cores: a 0.25 s feedback timeout rides through the
+    # VM's stalls; the supervisor's own timeout tests are elsewhere (tests/test_safety.py, test_faults_hil.py)
+    cfg = replace(cfg, safety=replace(cfg.safety, feedback_timeout_s=0.25))
     results = []
-    for attempt in range(2):
+    for attempt in range(3):
         out = tmp_path / f"try{attempt}"
         m, rc = run_hil(cfg, HILOptions(bus="socketcand", clock="realtime", duration=4.0, out=out, figures=False))
         _check_common(m, out / "blf-dsc", 500.0)

@@ -5,7 +5,8 @@ Already covered elsewhere (not repeated here):
 * every codec's ``decode`` on arbitrary ids/flags and 0–8-byte payloads returns a reject code, never raises:
   ``tests/test_drivers_odrive.py::test_decode_never_raises``, ``tests/test_drivers_dji.py::test_decode_never_raises``;
 * the fault-scenario loader raises only ConfigError: ``tests/test_faults.py::test_*loader_raises_only_config_error``;
-* ``SafetySupervisor.clamp`` on arbitrary floats and limits: ``tests/test_safety.py::test_clamp_never_exceeds_the_limits``.
+* ``SafetySupervisor.clamp`` on arbitrary floats and limits:
+  ``tests/test_safety.py::test_clamp_never_exceeds_the_limits``.
 
 Added here:
 

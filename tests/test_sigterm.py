@@ -1,0 +1,167 @@
+"""SIGTERM during a realtime HIL run (issue #4): an orderly stop, fast, with outputs and a zero-torque end.
+
+``python -m firmware_py hil --clock realtime --duration 30 --no-figures`` on the python-can virtual bus with
+the plant in the same process, SIGTERM once the loop runs. Expected (SYSTEM.md, firmware_py.safety,
+hil.runner):
+
+* the process exits within 1 s of the signal (safety_problems: "a stop on SIGINT/SIGTERM must finish within
+  1 s"; measured here ≈ 0.25 s);
+* exit code 1 — hil.runner returns 0 only for stop_reason "completed"; an interrupted run is not a success;
+* metrics.json is written, safety.stop_reason == "signal";
+* the CAN log ends with zero torque on every axis (safety.stop_cycles cycles of it), then IDLE per axis.
+
+Config: config/hil-odrive-500hz.yaml. With the default paper config (1 kHz, 20 ms feedback timeout) the
+in-process realtime run trips the supervisor by itself (stale_feedback after a 38 ms stall, 2.3 s into the
+run) on this shared VM, which stalls processes for 5–60 ms (and more while another test run shares the two
+cores); the 500 Hz config has a 100 ms timeout. The signal is sent as soon as the loop is known to run
+(~1 s into it) to keep the exposure short. If the supervisor still stops the run by itself first (seen under
+load: stale_feedback after a 122 ms stall, the emulated ODrive's 100 ms CAN watchdog 0x800, a state_limit
+predicted from a velocity jump after a stall), one retry with the same config made more tolerant of stalls
+(feedback timeout and drive watchdog 0.5 s, no look-ahead) — what is tested is the signal path, not stall
+tolerance.
+"""
+
+from __future__ import annotations
+
+import json
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import can
+import pytest
+import yaml
+
+from drivers import odrive as od
+from firmware_py.config import load_config
+
+ROOT = Path(__file__).resolve().parents[1]
+CONFIG = ROOT / "config" / "hil-odrive-500hz.yaml"
+#: the exit after SIGTERM must take at most this long [s] (the 1 s of safety_problems)
+EXIT_BOUND_S = 1.0
+#: at least this long after the process start before the signal [s] (imports + start-up take ~1.1 s)
+MIN_RUN_S = 1.5
+#: the retry's changes to CONFIG (see the module docstring)
+TOLERANT = {"safety": {"feedback_timeout_s": 0.5, "lookahead_s": 0.0}, "hil": {"watchdog_timeout_s": 0.5}}
+
+
+def _tolerant_config(path: Path) -> Path:
+    data = yaml.safe_load(CONFIG.read_text(encoding="utf-8"))
+    for section, values in TOLERANT.items():
+        data.setdefault(section, {}).update(values)
+    path.write_text(yaml.safe_dump(data, sort_keys=False), encoding="utf-8")
+    load_config(path)  # valid
+    return path
+
+
+def _start(out: Path, config: Path) -> tuple[subprocess.Popen[bytes], Path, Path]:
+    out.mkdir(parents=True, exist_ok=True)
+    stdout, stderr = out / "stdout.txt", out / "stderr.txt"
+    cmd = [sys.executable, "-m", "firmware_py", "hil", "--config", str(config), "--bus", "virtual",
+           "--clock", "realtime", "--duration", "30", "--out", str(out), "--no-figures"]
+    with stdout.open("wb") as so, stderr.open("wb") as se:
+        proc = subprocess.Popen(cmd, cwd=ROOT, stdout=so, stderr=se)
+    return proc, stdout, stderr
+
+
+def _wait_running(proc: subprocess.Popen[bytes], log: Path, t0: float, limit_s: float = 25.0) -> bool:
+    """True once the loop is running: the BLF log has its first compressed block on disk (python-can writes
+    one per ~128 KiB of frames: ~2700 frames, ~0.9 s of the loop at 500 Hz; start-up sends a few dozen, and
+    the signal handlers are installed before the loop starts) and MIN_RUN_S have passed."""
+    while time.monotonic() - t0 < limit_s:
+        if proc.poll() is not None:
+            return False
+        if time.monotonic() - t0 >= MIN_RUN_S and log.is_file() and log.stat().st_size > 0:
+            return True
+        time.sleep(0.05)
+    return False
+
+
+def _attempt(out: Path, config: Path) -> dict:
+    proc, stdout, stderr = _start(out, config)
+    t0 = time.monotonic()
+    folder = out / "blf-dsc"
+    try:
+        running = _wait_running(proc, folder / "can.blf", t0)
+        if not running:
+            if proc.poll() is None:
+                raise AssertionError(f"the HIL did not start within 25 s: {stderr.read_text()[-2000:]}")
+            return {"signalled": False, "rc": proc.returncode, "folder": folder, "stderr": stderr.read_text()}
+        t_sig = time.monotonic()
+        proc.send_signal(signal.SIGTERM)
+        proc.wait(timeout=30.0)
+        exit_s = time.monotonic() - t_sig
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait()
+    return {"signalled": True, "rc": proc.returncode, "exit_s": exit_s, "folder": folder,
+            "run_s": t_sig - t0, "stdout": stdout.read_text(), "stderr": stderr.read_text()}
+
+
+def _tripped_by_itself(r: dict) -> bool:
+    """The supervisor stopped the run on its own (VM stall) before the signal could."""
+    p = r["folder"] / "metrics.json"
+    if not p.is_file():
+        return False
+    reason = json.loads(p.read_text())["safety"]["stop_reason"]
+    return reason not in ("signal", None)
+
+
+@pytest.mark.slow
+def test_sigterm_stops_a_realtime_run_in_order(tmp_path) -> None:
+    configs = [CONFIG, _tolerant_config(tmp_path / "tolerant.yaml")]
+    tries = []
+    for attempt, config in enumerate(configs):
+        r = _attempt(tmp_path / f"try{attempt}", config)
+        cfg = load_config(config)
+        tries.append({k: r.get(k) for k in ("signalled", "rc", "exit_s")} | {"config": config.name})
+        p = r["folder"] / "metrics.json"
+        if p.is_file():
+            tries[-1]["stop_reason"] = json.loads(p.read_text())["safety"]["stop_reason"]
+        if r["signalled"] and not _tripped_by_itself(r):
+            break
+        if not _tripped_by_itself(r):
+            pytest.fail(f"the run ended before the signal without a safety stop: {r}")
+    else:
+        pytest.fail(f"the realtime run stopped by itself (safety) twice before SIGTERM: {tries}")
+    print(f"\nSIGTERM → exit in {r['exit_s'] * 1e3:.0f} ms ({r['run_s']:.1f} s after the start; tries {tries})")
+
+    assert "Traceback" not in r["stderr"], r["stderr"][-2000:]
+    assert r["exit_s"] <= EXIT_BOUND_S, f"exit {r['exit_s']:.3f} s after SIGTERM"
+    assert r["rc"] == 1, (r["rc"], r["stderr"][-2000:])  # interrupted run: not 0 (hil.runner), not -15 (killed)
+
+    folder = r["folder"]
+    m = json.loads((folder / "metrics.json").read_text())
+    s = m["safety"]
+    assert s["stop_reason"] == "signal" and s["state"] == "stopped", s
+    assert "SIGTERM" in s["stop_detail"], s
+    Ts = cfg.sim.Ts  # 2 ms
+    # the loop ran until the signal, not the 30 s: a few seconds at 500 Hz (periods lost to stalls are skipped)
+    assert 0 < m["steps"] < round(30.0 / Ts) and m["steps"] * Ts <= r["run_s"] + 0.5, m["steps"]
+    assert max(m["max_abs_torque"]) <= max(cfg.constraints.tau_max) + 1e-9
+
+    # CAN log: per axis, the torque commands end with a run of zeros (stop_cycles cycles + MotorGroup.stop's),
+    # after driving (some non-zero torque earlier), then Set_Axis_State IDLE (1) after the last torque command
+    nodes = cfg.motors.drives().node_ids
+    torque: dict[int, list[tuple[int, float]]] = {n: [] for n in nodes}
+    states: dict[int, list[tuple[int, int]]] = {n: [] for n in nodes}
+    for k, msg in enumerate(can.LogReader(str(folder / "can.blf"))):
+        node, cmd = msg.arbitration_id >> 5, msg.arbitration_id & 0x1F
+        if node not in torque or len(msg.data) != 8:
+            continue
+        if cmd == od.SET_INPUT_TORQUE:
+            torque[node].append((k, od.decode_input_torque(msg.data)))
+        elif cmd == od.SET_AXIS_STATE:
+            states[node].append((k, od.decode_set_axis_state(msg.data)))
+    for n in nodes:
+        vals = [v for _, v in torque[n]]
+        assert len(vals) >= m["steps"], (n, len(vals))  # the log is complete
+        assert vals[-1] == 0.0, (n, vals[-10:])
+        trailing = len(vals) - max((i + 1 for i, v in enumerate(vals) if v != 0.0), default=0)
+        assert trailing >= cfg.safety.stop_cycles + 1, (n, trailing, vals[-10:])
+        assert any(abs(v) > 1e-3 for v in vals), n
+        assert states[n] and states[n][-1][1] == od.AxisState.IDLE, (n, states[n][-3:])
+        assert states[n][-1][0] > torque[n][-1][0], n
