@@ -250,6 +250,8 @@ class MotorGroup:
 
     def _send_reliably(self, msg: can.Message, timeout: float = 0.1) -> bool:
         """Send outside the cycle, retrying a full transmit queue for up to ``timeout`` [s]."""
+        if self.tx_timestamp is not None:
+            msg.timestamp = self.tx_timestamp
         end = self._clock() + timeout
         while True:
             try:

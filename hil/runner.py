@@ -133,7 +133,7 @@ def run_hil(cfg: Config, o: HILOptions) -> tuple[dict[str, Any], int]:
         robot_bus = stack.enter_context(open_bus(cfg.bus.interface, channel, **bus_kw))
         log_bus = stack.enter_context(open_bus(cfg.bus.interface, channel, **bus_kw))
         log_path = out / f"can.{o.log_format}"
-        writer = can.Logger(str(log_path))
+        writer = _OneBusLog(can.Logger(str(log_path)))
         notifier = can.Notifier(log_bus, [writer], timeout=0.05)
         stack.callback(_stop_logging, notifier, writer)
 
@@ -201,6 +201,7 @@ def run_hil(cfg: Config, o: HILOptions) -> tuple[dict[str, Any], int]:
         loop = ControlLoop(cfg, ctrl, group, est, safety, cfg.loop.clock, after_send=after_send,
                            true_state=(plant.true_state if plant is not None and after_send else None))
         restore = install_signal_handlers(safety)
+        stack.callback(restore)  # a signal while the results are written only sets the (spent) stop flag
         rt_report: list[str] = []
         if o.robot:
             lc = cfg.loop
@@ -213,7 +214,6 @@ def run_hil(cfg: Config, o: HILOptions) -> tuple[dict[str, Any], int]:
             res = loop.run(duration)
             wall = time.perf_counter() - w0
         finally:
-            restore()
             if rt_report:
                 realtime_teardown()
             group.stop()
@@ -227,8 +227,10 @@ def run_hil(cfg: Config, o: HILOptions) -> tuple[dict[str, Any], int]:
 
         true_hist = _true_history(plant, plant_log if proc is not None else None)
         metrics, table = _outputs(cfg, o, ctrl.name, res, true_hist, group, wall, safety)
-    write_metrics(out / "metrics.json", metrics)
-    write_trace(out / "trace.csv", TRACE_COLUMNS + EXTRA_COLUMNS + EST_COLUMNS, table)
+        if faults is not None:
+            metrics["faults"] = faults.summary()
+        write_metrics(out / "metrics.json", metrics)
+        write_trace(out / "trace.csv", TRACE_COLUMNS + EXTRA_COLUMNS + EST_COLUMNS, table)
     if o.figures:
         from tools import figures
 
@@ -273,6 +275,25 @@ def _wait_ready(group: MotorGroup, timeout: float, proc: subprocess.Popen[bytes]
             group.startup()
             next_startup = time.monotonic() + 1.0
     return False
+
+
+class _OneBusLog(can.Listener):
+    """The CAN log of the one bus of a run: frames go to python-can's writer with ``channel`` cleared.
+
+    python-can's BLF/ASC writers turn a channel *name*'s trailing digits into the channel number
+    (``omr-hil-99999`` → 99999), which overflows BLF's u16 field and kills the listener thread; the log of a
+    single bus needs no channel number, the writer's default (1) is used.
+    """
+
+    def __init__(self, writer: can.Listener) -> None:
+        self.writer = writer
+
+    def on_message_received(self, msg: can.Message) -> None:
+        msg.channel = None  # this listener's own copy of the frame (each bus receives its own)
+        self.writer.on_message_received(msg)
+
+    def stop(self) -> None:
+        self.writer.stop()
 
 
 def _start_hub(port: int) -> tuple[subprocess.Popen[bytes], int]:

@@ -263,25 +263,12 @@ def test_safe_stop_sends_only_zero_torque_then_idle(cfg, runs, scenario: str) ->
         assert states and states[-1][4] == od.AxisState.IDLE and states[-1][0] > last_torque[0], states[-3:]
 
 
-@pytest.mark.xfail(
-    strict=True,
-    reason="known bug: MotorGroup.stop()/_send_reliably ignores tx_timestamp, so in a lockstep run the final "
-    "zero-torque + IDLE frames are logged with timestamp 0.0 after frames at t ≈ stop time (SYSTEM.md: the "
-    "lockstep log carries simulated time). Remove this mark when fixed.",
-)
 def test_lockstep_log_timestamps_are_simulated_time(runs) -> None:
     _, _, folder = runs.get("bus-silence")
     ts = np.array([msg.timestamp for msg in can.LogReader(str(folder / "can.blf"))])
     assert np.all(np.diff(ts) >= 0.0), np.flatnonzero(np.diff(ts) < 0.0)[:5]
 
 
-@pytest.mark.xfail(
-    strict=True,
-    reason="known bug (remaining edge of the fix in hil.runner): python-can's BLF writer parses a trailing number "
-    "of the channel name as a u16 channel; with `--bus virtual --channel NAME99999` its Notifier thread dies "
-    "(struct.error) and the CAN log stops silently. The runner's own random channel names no longer end in "
-    "digits. Remove this mark when the log writer is made independent of the channel name.",
-)
 @pytest.mark.filterwarnings("ignore::pytest.PytestUnhandledThreadExceptionWarning")
 def test_can_log_is_complete_whatever_the_virtual_channel_name(cfg, tmp_path) -> None:
     m, rc = run_hil(cfg, HILOptions(bus="virtual", channel="omr-test-99999", clock="lockstep", duration=0.3,

@@ -232,14 +232,8 @@ def test_load_config_on_arbitrary_yaml_text_raises_only_config_error(tmp_path_fa
         assert e.problems and all(isinstance(s, str) and s for s in e.problems)
 
 
-@pytest.mark.xfail(
-    strict=True,
-    raises=UnicodeDecodeError,
-    reason="known bug: firmware_py.config.load_config catches OSError but not UnicodeDecodeError from "
-    "read_text, so a config file that is not UTF-8 gives a traceback and exit 1 (`omr check-config`) instead "
-    "of ConfigError / exit 2 (SYSTEM.md exit codes); hil.faults.load_faults already catches both. "
-    "Remove this mark when fixed.",
-)
+# a config file that is not UTF-8 must be a ConfigError too (exit 2), not a UnicodeDecodeError traceback (this
+# test found it; fixed in firmware_py.schema's shared YAML reader)
 @settings(max_examples=200, deadline=None)
 @given(head=_yaml_text(), raw=st.binary(max_size=40))
 def test_load_config_on_arbitrary_bytes_raises_only_config_error(tmp_path_factory, head: str, raw: bytes) -> None:
@@ -259,10 +253,12 @@ _CFG = load_config()
 #: paper config: τ ∈ [−tau_min, tau_max] = [−1, 1] N·m per wheel (config/paper.yaml constraints)
 TAU_LO = np.array(_CFG.constraints.tau_min)
 TAU_HI = np.array(_CFG.constraints.tau_max)
+# ±Inf is left to test_controllers_do_not_raise_on_a_non_finite_state below (PD and quadratic-DSC raise on an
+# infinite θ, a known bug); NaN and huge values are in
 state_value = st.one_of(
     st.floats(-3, 3),  # around the operating range (kc1 ≤ 2, kc2 ≤ 0.3)
-    st.floats(allow_nan=True, allow_infinity=True),
-    st.sampled_from([0.0, 1e300, -1e300, 5e-324]),
+    st.floats(allow_nan=True, allow_infinity=False),
+    st.sampled_from([0.0, math.nan, 1e300, -1e300, 5e-324]),
 )
 vec3 = st.lists(state_value, min_size=3, max_size=3)
 
@@ -289,3 +285,30 @@ def test_clamp_bounds_every_controller_output(controller, steps) -> None:
             if controller.saturating:
                 # the BLF-DSC saturates by itself (eq. 7–8): its own output is already within the limits
                 assert np.all(np.abs(tau[np.isfinite(tau)]) <= np.maximum(TAU_HI, TAU_LO) + 1e-12)
+
+
+_NON_FINITE = [(name, arr, i, bad) for name in ("blf-dsc", "quadratic-dsc", "pd") for arr in ("x1", "x2")
+               for i in range(3) for bad in (math.nan, math.inf, -math.inf)]
+# found by test_clamp_bounds_every_controller_output: math.sin/cos(θ = ±Inf) raise ValueError; every
+# controller now checks θ before G⁻¹(θ) and goes to its safe state instead
+
+
+@pytest.mark.parametrize(
+    ("name", "arr", "i", "bad"),
+    _NON_FINITE,
+)
+def test_controllers_do_not_raise_on_a_non_finite_state(name: str, arr: str, i: int, bad: float) -> None:
+    ctrl = make_controller(name, _CFG)
+    ctrl.reset()
+    x1, x2 = np.array(_CFG.initial.x1), np.array(_CFG.initial.x2)
+    (x1 if arr == "x1" else x2)[i] = bad
+    c = _CFG.constraints
+    sup = SafetySupervisor(_CFG.safety, c.kc1, c.kc2, c.tau_min, c.tau_max)
+    sup.startup_check([True] * 3, [True] * 3)
+    with np.errstate(all="ignore"):
+        tau = ctrl.step(0.0, x1, x2)
+    out = sup.clamp(tau, np.zeros(3))
+    assert np.all(np.isfinite(out)) and np.all(out <= TAU_HI) and np.all(out >= -TAU_LO)
+    # and the supervisor stops the loop on it (CONTROL.md §3: non-finite → safe state)
+    assert not sup.check(0.0, [0.0] * 3, [0] * 3, ctrl.breach, ctrl.breach_reason, x1, x2)
+    assert sup.stop_reason in ("non_finite", "barrier"), sup.stop_reason

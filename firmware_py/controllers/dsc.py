@@ -114,6 +114,9 @@ class DSCController(Controller):
             # eq. 26: u = ζ2 − k2 z2 − ½ s − Ψ − Ŵᵀ S − ρ̂ tanh(s/ε) + k3 λ   (eq. 47: hs = k3 = 0, s = z2)
             u[i] = zeta2[i] - k2[i] * z2[i] - hs * si - psi[i] - Fh[i] - rho * th + k3[i] * lam[i]
         theta = q[2]
+        if not theta - theta == 0.0:  # θ NaN/±Inf (eq. 47 has no barrier to catch it): G⁻¹(θ) is undefined
+            self._log(xd, vd)
+            return self._safe("non-finite state")
         v0, v1, v2 = self.model.g_inv_apply(theta, u[0], u[1], u[2])  # v = G⁻¹(θ) u
         if not (v0 - v0 == 0.0 and v1 - v1 == 0.0 and v2 - v2 == 0.0):  # NaN or ±Inf
             self._log(xd, vd)

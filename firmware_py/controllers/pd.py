@@ -26,6 +26,8 @@ class PD(Controller):
         xd, vd = self.ref.evaluate(t)
         q = x1.tolist()
         qd = x2.tolist()
+        if not q[2] - q[2] == 0.0:  # θ NaN/±Inf: G⁻¹(θ) is undefined
+            return self._safe("non-finite state")
         Kp, Kd, sig = self.Kp, self.Kd, self.signals
         u0 = Kp[0] * (xd[0] - q[0]) + Kd[0] * (vd[0] - qd[0])
         u1 = Kp[1] * (xd[1] - q[1]) + Kd[1] * (vd[1] - qd[1])
