@@ -82,6 +82,7 @@ loop:
   clock: realtime
 
 hil:
+  watchdog_timeout_s: 0.5  # the drives' CAN watchdog, loose enough for this VM's stalls (see safety: below)
   encoder_rate_hz: 1000.0  # C620 feedback rate
 
 safety:

@@ -82,6 +82,7 @@ loop:
   clock: realtime
 
 hil:
+  watchdog_timeout_s: 0.5  # the drives' CAN watchdog, loose enough for this VM's stalls (see safety: below)
   encoder_rate_hz: 500.0   # Get_Encoder_Estimates cyclic at the control rate
 
 safety:

@@ -142,6 +142,9 @@ class ControlLoop:
         stopped_early = False
         try:
             if deadline is not None:
+                # the garbage-collector work above can take tens of ms: feed the drives' CAN watchdog now,
+                # the first cycle is one period away
+                group.send_torques(tau_cmd)
                 deadline.start()
             while True:
                 if deadline is not None:
