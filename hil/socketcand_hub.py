@@ -481,6 +481,9 @@ class SocketcandHub:
         self._changed = threading.Condition(self._lock)
         self._receivers: dict[str, list[_Session]] = {}
         self._sessions: set[_Session] = set()
+        #: every session ever started, until close() has joined its threads (a session leaves _sessions
+        #: when its client disconnects, while its threads are still finishing)
+        self._started: list[_Session] = []
         # counters, guarded by self._lock (plain ints: this is on every frame's path)
         self._n_received = self._n_forwarded = self._n_dropped = self._n_rejected = 0
         self._n_injected = self._n_clients_total = 0
@@ -561,6 +564,12 @@ class SocketcandHub:
             session.abort()
         for session in sessions:
             session.reader.join(max(0.0, deadline - time.monotonic()))
+        # a client that disconnected just before close() left the session set already, but its threads may
+        # still be finishing: join every thread of this hub, not only those of the sessions seen above
+        me = threading.current_thread()
+        for t in self._threads():
+            if t is not me:
+                t.join(max(0.0, deadline - time.monotonic()))
         stuck = [t.name for t in self._threads() if t.is_alive()]
         if stuck:
             log.error("socketcand hub: threads still running after close(): %s", stuck)
@@ -584,7 +593,7 @@ class SocketcandHub:
         """Every thread this hub started (for close() and tests)."""
         threads = [self._acceptor] if self._acceptor is not None else []
         with self._lock:
-            sessions = list(self._sessions)
+            sessions = list(self._sessions | set(self._started))
         for s in sessions:
             threads += [s.reader, s.writer]
         return threads
@@ -789,6 +798,8 @@ class SocketcandHub:
                 return
             session = _Session(self, conn, peer)
             self._sessions.add(session)
+            self._started = [x for x in self._started if x.reader.is_alive() or x.writer.is_alive()]
+            self._started.append(session)
             self._n_clients_total += 1
             session.start()
         log.debug("client %s connected", peer)
