@@ -87,8 +87,8 @@ hil:
 
 safety:
   # This shared 2-core VM stalls a process for 5–60 ms about twice a second (a bare 1 kHz loop under
-  # SCHED_FIFO shows it too: hypervisor steal). A 20 ms feedback timeout trips on those stalls.
-  feedback_timeout_s: 0.1
+  # SCHED_FIFO shows it too, up to 110 ms: hypervisor steal). A 20 ms feedback timeout trips on those stalls.
+  feedback_timeout_s: 0.25
 
 estimator:
   # Realtime: a reading's age is known only to the bus timestamp's accuracy; at ~2.5 rad/s a 0.5 ms timing
