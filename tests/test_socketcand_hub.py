@@ -25,6 +25,7 @@ from collections.abc import Callable, Iterator, Sequence
 from pathlib import Path
 
 import can
+import canhelpers
 import pytest
 from can.interfaces.socketcand import socketcand as pycan_socketcand
 from hypothesis import given
@@ -95,16 +96,7 @@ def client(port: int, channel: str = "can0", **kwargs: object) -> Iterator[can.B
 
 def recv_n(bus: can.BusABC, n: int, timeout: float = TIMEOUT) -> list[can.Message]:
     """Receive up to *n* frames, giving up after *timeout* seconds in total."""
-    deadline = time.monotonic() + timeout
-    out: list[can.Message] = []
-    while len(out) < n:
-        remaining = deadline - time.monotonic()
-        if remaining <= 0:
-            break
-        msg = bus.recv(timeout=remaining)
-        if msg is not None:
-            out.append(msg)
-    return out
+    return canhelpers.recv_n(bus, n, timeout)
 
 
 def wait_until(predicate: Callable[[], bool], timeout: float = TIMEOUT) -> bool:

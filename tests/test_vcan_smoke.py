@@ -20,6 +20,7 @@ from collections.abc import Iterator
 from pathlib import Path
 
 import can
+import canhelpers
 import pytest
 from can.interfaces.socketcan import CyclicSendTask
 
@@ -45,16 +46,7 @@ def vcan_bus(channel: str, **kwargs: object) -> Iterator[can.BusABC]:
 
 def recv_n(bus: can.BusABC, n: int, timeout: float = TIMEOUT) -> list[can.Message]:
     """Receive up to *n* frames, giving up after *timeout* seconds in total."""
-    deadline = time.monotonic() + timeout
-    out: list[can.Message] = []
-    while len(out) < n:
-        remaining = deadline - time.monotonic()
-        if remaining <= 0:
-            break
-        msg = bus.recv(timeout=remaining)
-        if msg is not None:
-            out.append(msg)
-    return out
+    return canhelpers.recv_n(bus, n, timeout)
 
 
 def drain(bus: can.BusABC, quiet: float = 0.3, limit: int = 10_000) -> int:
