@@ -31,7 +31,7 @@ import yaml
 from drivers.bus import open_bus
 from drivers.motor_group import MotorGroup
 from drivers.protocol import frame_bits, get_protocol
-from firmware_py.config import Config, to_dict
+from firmware_py.config import Config, feasibility_problems, to_dict
 from firmware_py.controllers import SIGNALS, make_controller
 from firmware_py.controllers.base import N_SIGNALS
 from firmware_py.estimator import StateEstimator, WheelStateEstimator
@@ -179,7 +179,7 @@ def run_hil(cfg: Config, o: HILOptions) -> tuple[dict[str, Any], int]:
             ready = _wait_ready(group, timeout=cfg.safety.startup_timeout_s if o.robot else 60.0, proc=proc,
                                 lockstep=cfg.loop.clock == "lockstep")
         problems = safety.startup_check(_nodes_seen(group), [group.protocol.wheel_ready(group.feedback, i)
-                                                              for i in range(3)])
+                                                              for i in range(3)], feasibility_problems(cfg))
         if not ready or problems:
             group.stop()
             raise HILSetupError("drives not ready: " + "; ".join(problems or ["no feedback from the plant"]))
