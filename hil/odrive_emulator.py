@@ -87,8 +87,11 @@ class ODriveEmulator(MotorDriverEmulator):
         torque_limit_Nm: float = math.inf,
         control_mode: int = od.ControlMode.POSITION_CONTROL,
         frame_hook: FrameHook | None = None,
+        periodic_heartbeat: bool = False,
     ) -> None:
         super().__init__(bus, plant, wheels, frame_hook=frame_hook)
+        if periodic_heartbeat and frame_hook is not None:
+            raise ValueError("odrive emulator: periodic_heartbeat needs frame_hook=None (faults act per frame)")
         for w in self.wheels:
             if w.node_id > od.MAX_NODE_ID:
                 raise ValueError(f"odrive emulator: node_id must be 0..{od.MAX_NODE_ID}, got {w.node_id}")
@@ -121,6 +124,12 @@ class ODriveEmulator(MotorDriverEmulator):
         self._rev_per_rad = [w.gear_ratio * w.direction / _TAU for w in self.wheels]
         self._enc_msgs = [od.message(w.node_id, od.GET_ENCODER_ESTIMATES, bytearray(8)) for w in self.wheels]
         self._hb_msgs = [od.message(w.node_id, od.HEARTBEAT, bytearray(8)) for w in self.wheels]
+        #: heartbeats as the bus's periodic tasks (socketcan: the kernel's broadcast manager sends them on its
+        #: own clock, as a drive would); the tick only rewrites their data when state or error change
+        self.periodic_heartbeat = periodic_heartbeat
+        self._hb_rate = heartbeat_rate_hz
+        self._hb_tasks: list[can.ModifiableCyclicTaskABC] = []
+        self._hb_sent = [(-1, -1)] * 3
 
     # ---- public extras ---------------------------------------------------------------------------
 
@@ -219,11 +228,30 @@ class ODriveEmulator(MotorDriverEmulator):
                         self._apply(i)
         if self._encoder.due(now):
             self._feedback_now(now)
-        if self._heartbeat.due(now):
+        if self.periodic_heartbeat:
+            self._update_periodic_heartbeats()
+        elif self._heartbeat.due(now):
             for i in range(3):
                 buf = self._hb_msgs[i].data
                 od.pack_heartbeat(buf, self.axis_error[i] & 0xFFFFFFFF, self.axis_state[i])
                 self._emit(self._hb_msgs[i], now)
+
+    def _update_periodic_heartbeats(self) -> None:
+        """Start the periodic heartbeat tasks once; rewrite a task's frame when its axis state/error changed."""
+        for i in range(3):
+            content = (self.axis_error[i] & 0xFFFFFFFF, self.axis_state[i])
+            if content == self._hb_sent[i]:
+                continue
+            self._hb_sent[i] = content
+            msg = self._hb_msgs[i]
+            od.pack_heartbeat(msg.data, content[0], content[1])
+            if len(self._hb_tasks) <= i:
+                task = self.bus.send_periodic(msg, 1.0 / self._hb_rate, store_task=True)
+                assert isinstance(task, can.ModifiableCyclicTaskABC)
+                self._hb_tasks.append(task)
+                self.tx += 1
+            else:
+                self._hb_tasks[i].modify_data(msg)
 
     def _feedback_now(self, now: float) -> None:
         angles = self.plant.wheel_angles()

@@ -39,7 +39,8 @@ def run_plant(cfg: Config, bus_kind: str, channel: str, protocol: str, clock: st
     try:
         with open_bus(bus_kind, channel, **kw) as bus:
             plant = PlantSimulator(cfg, bus, protocol, frame_hook=faults.hook if faults else None,
-                                   lockstep=clock == "lockstep")
+                                   lockstep=clock == "lockstep",
+                                   periodic_heartbeat=bus_kind == "socketcan" and clock == "realtime" and not faults)
             plant.record = log is not None
             if faults is not None:
                 faults.attach(plant)

@@ -59,10 +59,14 @@ class PlantSimulator:
         Emulated drivers (``odrive`` or ``dji``).
     frame_hook : FrameHook, optional
         Fault injection on every outgoing frame.
+    lockstep : bool
+        One feedback per cycle from :meth:`lockstep_cycle` / :meth:`lockstep_serve`, no cyclic encoder frames.
+    periodic_heartbeat : bool
+        Realtime on socketcan: the drives' heartbeats as periodic tasks of the kernel's broadcast manager.
     """
 
     def __init__(self, cfg: Config, bus: can.BusABC, protocol: str, frame_hook: FrameHook | None = None,
-                 lockstep: bool = False) -> None:
+                 lockstep: bool = False, periodic_heartbeat: bool = False) -> None:
         self.cfg = cfg
         self.Ts = cfg.sim.Ts
         self.body = RigidBodyPlant(cfg.plant, wheels=True)
@@ -72,6 +76,8 @@ class PlantSimulator:
         for key in ("encoder_rate_hz", "feedback_rate_hz"):
             if lockstep and key in options:
                 options[key] = 0.0  # lockstep: one feedback per cycle from feedback_now, none cyclic
+        if periodic_heartbeat and "heartbeat_rate_hz" in options:
+            options["periodic_heartbeat"] = True  # the bus's periodic tasks (kernel BCM on socketcan)
         self.emulator: MotorDriverEmulator = get_emulator(
             protocol, bus, self, wheel_configs(cfg), frame_hook=frame_hook, **options
         )

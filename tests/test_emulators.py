@@ -362,3 +362,31 @@ def test_registry_and_config_errors(pair: tuple[can.BusABC, can.BusABC]) -> None
         ODriveEmulator(bus, FakePlant(), ODRIVE_WHEELS[:2])
     with pytest.raises(ValueError, match="torque_constant"):
         DJIEmulator(bus, FakePlant(), [WheelConfig(1), WheelConfig(2), WheelConfig(3)])
+
+
+def test_odrive_periodic_heartbeats_are_bus_tasks_that_follow_the_axis_state(
+    pair: tuple[can.BusABC, can.BusABC],
+) -> None:
+    """periodic_heartbeat=True: the heartbeats are the bus's periodic tasks (the kernel's BCM on socketcan, a
+    python-can thread here), started on the first tick and rewritten on state changes; tick() sends none."""
+    import time
+
+    emu_bus, probe = pair
+    emu = ODriveEmulator(emu_bus, FakePlant(), ODRIVE_WHEELS, encoder_rate_hz=0.0, heartbeat_rate_hz=50.0,
+                         periodic_heartbeat=True)
+    emu.tick(0.0)
+    time.sleep(0.3)  # no tick meanwhile: every heartbeat now comes from the periodic tasks
+    hb = [m for m in _drain(probe) if m.arbitration_id & 0x1F == od.HEARTBEAT]
+    assert len({m.arbitration_id >> 5 for m in hb}) == 3
+    assert len(hb) >= 3 * 5  # 50 Hz for 0.3 s: ~15 per axis; loose
+    assert {od.decode_heartbeat(m.data)[1] for m in hb} == {od.AxisState.IDLE}
+    _closed_loop(emu)
+    emu.tick(0.01)  # the tick rewrites the tasks' data, it does not send a heartbeat itself
+    time.sleep(0.2)
+    _drain(probe)
+    time.sleep(0.2)
+    hb = [m for m in _drain(probe) if m.arbitration_id & 0x1F == od.HEARTBEAT]
+    assert hb and {od.decode_heartbeat(m.data)[1] for m in hb} == {od.AxisState.CLOSED_LOOP_CONTROL}
+    emu_bus.stop_all_periodic_tasks()
+    with pytest.raises(ValueError):
+        ODriveEmulator(emu_bus, FakePlant(), ODRIVE_WHEELS, periodic_heartbeat=True, frame_hook=lambda m, t: [(t, m)])
