@@ -239,10 +239,6 @@ class MotorGroup:
         for msg in self.protocol.stop_messages():
             self._send_reliably(msg)
 
-    def reset_decoding(self) -> None:
-        """Forget the protocol's decoding state (multi-turn unwrapping), e.g. when a run starts after a pause."""
-        self.protocol.reset()
-
     def reset_counters(self) -> None:
         self.tx = self.rx = self.rejected = self.dropped = 0
         for i in range(len(self.reject_counts)):

@@ -40,8 +40,6 @@ class RigidBodyPlant:
         self.s = [0.0] * 9  # x, y, θ, vx, vy, ω, φ0, φ1, φ2
         self.x1 = np.zeros(3)
         self.x2 = np.zeros(3)
-        #: multiplicative parameter changes (fault injection): friction factor, mass factor
-        self.tau_scale = 1.0
 
     def reset(self, x1: tuple[float, ...], x2: tuple[float, ...], t: float = 0.0) -> None:
         self.t = t
@@ -129,14 +127,6 @@ class RigidBodyPlant:
         s = self.s
         self.x1[0], self.x1[1], self.x1[2] = s[0], s[1], s[2]
         self.x2[0], self.x2[1], self.x2[2] = s[3], s[4], s[5]
-
-    def true_drift(self, out: np.ndarray) -> np.ndarray:
-        """F(x2) + d(t) with the true parameters, for the 'NN estimate vs true F + d' figure."""
-        s = self.s
-        f0, f1, f2 = self.model.drift(s[3], s[4], s[5])
-        g0, g1, g2 = self.model.g_apply(s[2], *self.disturbance(self.t))
-        out[0], out[1], out[2] = f0 + g0, f1 + g1, f2 + g2
-        return out
 
     def wheel_angles(self) -> tuple[float, float, float]:
         """Wheel angles φ [rad] (integrated only with ``wheels=True``)."""

@@ -419,6 +419,15 @@ def _fig_torque(tb: Table, b: Bounds, name: str, adaptive: bool) -> Figure:
     return fig
 
 
+def _finish_xy(ax: Axes, b: Bounds) -> None:
+    """The common end of the XY-path axes: the ±kc1 box, labels, equal aspect, legend."""
+    _kc1_box(ax, b)
+    ax.set_xlabel("x [m]")
+    ax.set_ylabel("y [m]")
+    ax.set_aspect("equal", adjustable="datalim")
+    _legend(ax)
+
+
 def _kc1_box(ax: Axes, b: Bounds) -> None:
     kx, ky = b.kc1[0], b.kc1[1]
     ax.plot([-kx, kx, kx, -kx, -kx], [-ky, -ky, ky, ky, -ky], label="±kc1", **_BOUND_STYLE)
@@ -432,11 +441,7 @@ def _fig_xy(tb: Table, b: Bounds, name: str) -> Figure:
     ax.plot(tb["x"][i], tb["y"][i], color="C0", lw=1.4, label="actual")
     ax.plot(tb["x"][0], tb["y"][0], "o", color="C0", ms=8, label="start (actual)")
     ax.plot(tb["x_d"][0], tb["y_d"][0], "s", color="k", mfc="none", ms=8, label="start (desired)")
-    _kc1_box(ax, b)
-    ax.set_xlabel("x [m]")
-    ax.set_ylabel("y [m]")
-    ax.set_aspect("equal", adjustable="datalim")
-    _legend(ax)
+    _finish_xy(ax, b)
     return fig
 
 
@@ -541,11 +546,7 @@ def _fig_compare_xy(tables: Mapping[str, Table], b: Bounds) -> Figure:
         ax.plot(tb["x"][j], tb["y"][j], color=_colour(name, k), lw=1.3, label=name)
     ax.plot(first["x"][0], first["y"][0], "o", color="k", ms=8, label="start (actual)")
     ax.plot(first["x_d"][0], first["y_d"][0], "s", color="k", mfc="none", ms=8, label="start (desired)")
-    _kc1_box(ax, b)
-    ax.set_xlabel("x [m]")
-    ax.set_ylabel("y [m]")
-    ax.set_aspect("equal", adjustable="datalim")
-    _legend(ax)
+    _finish_xy(ax, b)
     return fig
 
 
