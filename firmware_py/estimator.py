@@ -1,19 +1,25 @@
-"""State estimation from the wheel encoders: a filterpy Kalman filter per wheel, then odometry.
+"""State estimation from the wheel encoders: a Kalman filter per wheel, then odometry.
 
 Data flow, one update per received feedback set (SYSTEM.md, the loop):
 
-* :class:`WheelStateEstimator` — one :class:`filterpy.kalman.KalmanFilter` per wheel, state
-  [φ, ω] (wheel angle, unwrapped [rad]; wheel speed [rad/s]). Input: the three commanded wheel torques τ,
-  through the θ-independent wheel-space input matrix (1/r) M_w, M_w = P(θ) G(θ) (CONTROL.md §1, eq. 2, 6).
-  Measurement: the encoder angle (wrapped or not) and, where the drive reports one, the speed.
+* :class:`WheelStateEstimator` — one Kalman filter per wheel, state [φ, ω] (wheel angle, unwrapped [rad];
+  wheel speed [rad/s]). Input: the three commanded wheel torques τ, through the θ-independent wheel-space
+  input matrix (1/r) M_w, M_w = P(θ) G(θ) (CONTROL.md §1, eq. 2, 6). Measurement: the encoder angle
+  (wrapped or not) and, where the drive reports one, the speed. The filter is filterpy's
+  :class:`~filterpy.kalman.KalmanFilter` — the same F, B, Q, H, R and the same equations (predict
+  x = Fx + Bu, P = FPFᵀ + Q; update with the Joseph form P = (I−KH)P(I−KH)ᵀ + KRKᵀ) — written out for 2×2
+  matrices on plain floats: no arrays are allocated per update (filterpy rebinds x, P, K, S, y… on every
+  call, ≈ 60 µs for three wheels here against ≈ 10 µs). :class:`FilterpyWheelEstimator` is the same
+  estimator on filterpy's objects: the reference, held to this one within 1e-12 by the tests.
 * :class:`OmniOdometry` — eq. 2 inverted: q̇ = r P(θ)⁻¹ ω_w, and the pose from the measured encoder-angle
   increments, Δq = r P(θ_mid)⁻¹ Δφ.
 * :class:`StateEstimator` — the façade the loop uses: ``reset(x1_0, x2_0)``, then
   ``update(t, wheel_angle, wheel_speed, tau_cmd)`` writing into the preallocated ``x1`` = [x, y, θ] and
   ``x2`` = [vx, vy, ω].
 
-All arrays are allocated at construction; ``update`` writes into them. filterpy itself allocates a few small
-arrays per predict/update (it rebinds ``x`` and ``P``); that cost is measured by ``tools/bench_estimator.py``.
+Everything is allocated at construction; ``update`` allocates nothing when its inputs are Python lists (or
+``array.array``), as the loop passes them (numpy inputs work too: reading their elements creates numpy
+scalars).
 """
 
 from __future__ import annotations
@@ -22,9 +28,8 @@ import math
 from collections.abc import Sequence
 
 import numpy as np
-from filterpy.kalman import KalmanFilter
 
-from firmware_py.model import RobotParams, input_matrix, wheel_matrix
+from firmware_py.model import _COS_A, _SIN_A, RobotParams, input_matrix, wheel_matrix
 
 TWO_PI = 2.0 * math.pi
 
@@ -50,8 +55,13 @@ def wheel_input_matrix(p: RobotParams) -> np.ndarray:
     return wheel_matrix(0.0, p.L) @ input_matrix(0.0, p)
 
 
-class WheelStateEstimator:
-    """Three per-wheel Kalman filters (filterpy), state [φ, ω], input τ, measurement angle (+ speed).
+def _floor(x: float) -> float:
+    """⌊x⌋ as a float (exact for |x| < 2⁵²; no int object, unlike math.floor)."""
+    return x - x % 1.0
+
+
+class _WheelFilterModel:
+    """What both wheel estimators share: the filter's matrices, from the nominal model and the noise figures.
 
     Per wheel i, between two updates dt apart, with the torques held (zero-order hold):
 
@@ -60,7 +70,9 @@ class WheelStateEstimator:
     i.e. F = [[1, dt], [0, 1]], B = [½ dt², dt]ᵀ (1/r) M_w[i, :], u = τ. Everything else that accelerates
     the wheel (viscous friction, the ω-coupling of eq. 6, Ṗ q̇, disturbances, parameter error) is modelled
     as white acceleration noise of spectral density ``accel_psd``: Q = q [[dt³/3, dt²/2], [dt²/2, dt]].
-    F, B and Q are shared buffers, rebuilt in place only when dt moves by more than ``dt_rtol``.
+    Measurement: H = I, R = diag(σ_φ², σ_ω²) (angle and speed), or H = [1, 0], R = [σ_φ²] (angle only).
+    F, B and Q are rebuilt only when dt moves by more than ``dt_rtol`` (the rule both estimators follow, so
+    that they use the same matrices).
 
     Parameters
     ----------
@@ -120,56 +132,109 @@ class WheelStateEstimator:
         self.accel_psd = float(accel_psd)
         self.init_speed_sigma = float(init_speed_sigma)
         self.dt_rtol = float(dt_rtol)
-
         #: (1/r) M_w: wheel acceleration [rad/s²] per N·m of each torque, from the nominal parameters.
         self.Mw_r = wheel_input_matrix(params) / params.r
+        #: R = diag(σ_φ², σ_ω²)
+        self.r_angle = self.angle_sigma**2
+        self.r_speed = self.speed_sigma**2
         #: Estimated wheel angles φ [rad] (unwrapped, wheel side) and speeds ω_w [rad/s].
         self.angle = np.zeros(3)
         self.omega = np.zeros(3)
         #: Last measured wheel angles, unwrapped [rad] (odometry integrates their increments).
         self.angle_meas = np.zeros(3)
-
         self._dt = 0.0
-        self._F = np.eye(2)
-        self._Q = np.zeros((2, 2))
-        self._B = [np.zeros((2, 3)) for _ in range(3)]
-        self._u = np.zeros(3)
-        self._z2 = np.zeros(2)
-        self._z1 = np.zeros(1)
-        self._H2 = np.eye(2)
-        self._H1 = np.array([[1.0, 0.0]])
-        self._R2 = np.diag([self.angle_sigma**2, self.speed_sigma**2])
-        self._R1 = np.array([[self.angle_sigma**2]])
-        self._kf: list[KalmanFilter] = []
-        for i in range(3):
-            kf = KalmanFilter(dim_x=2, dim_z=2, dim_u=3)
-            kf.x = np.zeros(2)  # 1-D state: z, u and B·u stay 1-D, no (2,1)+(2,) broadcasting
-            kf.F = self._F
-            kf.Q = self._Q
-            kf.B = self._B[i]
-            kf.H = self._H2
-            kf.R = self._R2
-            self._kf.append(kf)
+
+    def _needs_rebuild(self, dt: float) -> bool:
+        return abs(dt - self._dt) > self.dt_rtol * self._dt
+
+
+class WheelStateEstimator(_WheelFilterModel):
+    """Three per-wheel Kalman filters, state [φ, ω], input τ, measurement angle (+ speed), on plain floats.
+
+    filterpy's :class:`~filterpy.kalman.KalmanFilter` equations with the matrices of the base class (see
+    there and :class:`FilterpyWheelEstimator`), unrolled for 2×2: ``update`` allocates nothing. The
+    covariance is propagated through every update, a missing reading included (predict only), so P grows
+    across a feedback gap exactly as filterpy's does.
+
+    Parameters
+    ----------
+    See :class:`_WheelFilterModel`.
+
+    Attributes
+    ----------
+    angle, omega, angle_meas : ndarray, shape (3,)
+        Posterior angle and speed, last measured (unwrapped) angle, per wheel (written in place).
+    angle_l, omega_l, angle_meas_l : list of float
+        The same as Python lists (what the odometry and the loop read: no numpy scalars).
+    """
+
+    def __init__(self, params: RobotParams, **kw: float | int | bool | None) -> None:
+        super().__init__(params, **kw)  # type: ignore[arg-type]
+        # F = [[1, dt], [0, 1]], Q = [[q00, q01], [q01, q11]], B_i = [h·Mw_r[i, :], dt·Mw_r[i, :]]
+        self._F01 = 0.0
+        self._q00 = self._q01 = self._q11 = 0.0
+        self._mw = [[float(v) for v in row] for row in self.Mw_r]
+        self._b0 = [[0.0] * 3 for _ in range(3)]  # row 0 of B_i (angle)
+        self._b1 = [[0.0] * 3 for _ in range(3)]  # row 1 of B_i (speed)
+        # per wheel: x = [φ, ω], P = [[p00, p01], [p10, p11]], and the last prior
+        self._x0 = [0.0] * 3
+        self._x1 = [0.0] * 3
+        self._p00 = [0.0] * 3
+        self._p01 = [0.0] * 3
+        self._p10 = [0.0] * 3
+        self._p11 = [0.0] * 3
+        self._prior0 = [0.0] * 3
+        self._prior1 = [0.0] * 3
+        self.angle_l = [0.0] * 3
+        self.omega_l = [0.0] * 3
+        self.angle_meas_l = [0.0] * 3
         self._set_dt(1e-3)
 
+    # ---- read-outs (allocate; not for the hot path) --------------------------------------------------
+
     @property
-    def filters(self) -> tuple[KalmanFilter, KalmanFilter, KalmanFilter]:
-        """The three filterpy filters (read their ``x``, ``P``, ``K``, ``y``; do not rebind F, B, Q)."""
-        return self._kf[0], self._kf[1], self._kf[2]
+    def x(self) -> np.ndarray:
+        """Posterior states [[φ, ω] per wheel], shape (3, 2)."""
+        return np.array([self._x0, self._x1]).T
+
+    @property
+    def P(self) -> np.ndarray:
+        """Posterior covariances, shape (3, 2, 2)."""
+        return np.array([[[self._p00[i], self._p01[i]], [self._p10[i], self._p11[i]]] for i in range(3)])
+
+    @property
+    def x_prior(self) -> np.ndarray:
+        """States after the last prediction (before the correction), shape (3, 2)."""
+        return np.array([self._prior0, self._prior1]).T
+
+    @property
+    def F(self) -> np.ndarray:
+        return np.array([[1.0, self._F01], [0.0, 1.0]])
+
+    @property
+    def Q(self) -> np.ndarray:
+        return np.array([[self._q00, self._q01], [self._q01, self._q11]])
+
+    def B(self, i: int) -> np.ndarray:
+        """B of wheel i, shape (2, 3)."""
+        return np.array([self._b0[i], self._b1[i]])
+
+    # ---- the filter -----------------------------------------------------------------------------------
 
     def _set_dt(self, dt: float) -> None:
-        """Rebuild F, B, Q in place for the period dt [s] (the filters hold references to them)."""
+        """F, B, Q for the period dt [s] (the expressions of FilterpyWheelEstimator._set_dt)."""
         self._dt = dt
-        self._F[0, 1] = dt
+        self._F01 = dt
         q = self.accel_psd
-        self._Q[0, 0] = q * dt**3 / 3.0
-        self._Q[0, 1] = self._Q[1, 0] = q * dt**2 / 2.0
-        self._Q[1, 1] = q * dt
+        self._q00 = q * dt**3 / 3.0
+        self._q01 = q * dt**2 / 2.0
+        self._q11 = q * dt
         h = 0.5 * dt * dt
         for i in range(3):
-            B, m = self._B[i], self.Mw_r[i]
-            np.multiply(m, h, out=B[0])
-            np.multiply(m, dt, out=B[1])
+            m, b0, b1 = self._mw[i], self._b0[i], self._b1[i]
+            for j in range(3):
+                b0[j] = m[j] * h
+                b1[j] = m[j] * dt
 
     def start(self, wheel_angle: FloatSeq, omega0: FloatSeq, wheel_speed: FloatSeq | None = None) -> None:
         """Initialise the filters at the first reading.
@@ -184,17 +249,15 @@ class WheelStateEstimator:
             First speed reading [rad/s]; fused with ``omega0`` when given.
         """
         for i in range(3):
-            kf = self._kf[i]
             phi = float(wheel_angle[i])
-            kf.x = np.array([phi, float(omega0[i])])
-            kf.P = np.diag([self.angle_sigma**2, self.init_speed_sigma**2])
+            self._x0[i] = phi
+            self._x1[i] = float(omega0[i])
+            self._p00[i] = self.angle_sigma**2
+            self._p01[i] = self._p10[i] = 0.0
+            self._p11[i] = self.init_speed_sigma**2
             if wheel_speed is not None:
-                self._z2[0] = phi
-                self._z2[1] = wheel_speed[i]
-                kf.update(self._z2, self._R2, self._H2)
-            self.angle_meas[i] = phi
-            self.angle[i] = kf.x[0]
-            self.omega[i] = kf.x[1]
+                self._update2(i, phi, float(wheel_speed[i]))
+            self._publish(i, phi)
 
     def update(
         self,
@@ -217,9 +280,195 @@ class WheelStateEstimator:
         tau : sequence of 3 float
             Wheel torques [N·m] commanded over the last dt (the command sent after the previous update).
         fresh : sequence of 3 bool, optional
-            Which wheels have a new reading; a stale wheel is only predicted, and its predicted angle stands in
-            for the measured one in :attr:`angle_meas`. Default: all fresh.
+            Which wheels have a new reading; a stale wheel is only predicted (its covariance grows), and its
+            predicted angle stands in for the measured one in :attr:`angle_meas`. Default: all fresh.
         """
+        predict = dt > 0.0
+        if predict and abs(dt - self._dt) > self.dt_rtol * self._dt:
+            self._set_dt(dt)
+        u0 = float(tau[0])
+        u1 = float(tau[1])
+        u2 = float(tau[2])
+        period = self.angle_period
+        i = 0
+        while i < 3:
+            if predict:
+                self._predict(i, u0, u1, u2)
+            if fresh is not None and not fresh[i]:
+                self._publish(i, self._x0[i])
+            else:
+                phi = float(wheel_angle[i])
+                if period > 0.0:
+                    phi += period * _floor((self._x0[i] - phi) / period + 0.5)
+                if wheel_speed is None:
+                    self._update1(i, phi)
+                else:
+                    self._update2(i, phi, float(wheel_speed[i]))
+                self._publish(i, phi)
+            i += 1
+
+    def _predict(self, i: int, u0: float, u1: float, u2: float) -> None:
+        """x = F x + B u; P = F P Fᵀ + Q (filterpy's predict, alpha = 1)."""
+        dt = self._F01
+        b0, b1 = self._b0[i], self._b1[i]
+        x0, x1 = self._x0[i], self._x1[i]
+        x0 = (x0 + dt * x1) + (b0[0] * u0 + b0[1] * u1 + b0[2] * u2)
+        x1 = x1 + (b1[0] * u0 + b1[1] * u1 + b1[2] * u2)
+        self._x0[i] = self._prior0[i] = x0
+        self._x1[i] = self._prior1[i] = x1
+        p00, p01, p10, p11 = self._p00[i], self._p01[i], self._p10[i], self._p11[i]
+        # F P = [[p00 + dt p10, p01 + dt p11], [p10, p11]]; (F P) Fᵀ, then + Q
+        f00 = p00 + dt * p10
+        f01 = p01 + dt * p11
+        self._p00[i] = (f00 + f01 * dt) + self._q00
+        self._p01[i] = f01 + self._q01
+        self._p10[i] = (p10 + p11 * dt) + self._q01
+        self._p11[i] = p11 + self._q11
+
+    def _update2(self, i: int, z0: float, z1: float) -> None:
+        """Angle and speed: H = I, R = diag(r_φ, r_ω); K = P S⁻¹; Joseph form."""
+        r0, r1 = self.r_angle, self.r_speed
+        p00, p01, p10, p11 = self._p00[i], self._p01[i], self._p10[i], self._p11[i]
+        s00 = p00 + r0
+        s11 = p11 + r1
+        det = s00 * s11 - p01 * p10
+        si00, si01, si10, si11 = s11 / det, -p01 / det, -p10 / det, s00 / det
+        k00 = p00 * si00 + p01 * si10
+        k01 = p00 * si01 + p01 * si11
+        k10 = p10 * si00 + p11 * si10
+        k11 = p10 * si01 + p11 * si11
+        x0, x1 = self._x0[i], self._x1[i]
+        y0, y1 = z0 - x0, z1 - x1
+        self._x0[i] = x0 + (k00 * y0 + k01 * y1)
+        self._x1[i] = x1 + (k10 * y0 + k11 * y1)
+        # P = (I − K) P (I − K)ᵀ + K R Kᵀ
+        a00, a01, a10, a11 = 1.0 - k00, -k01, -k10, 1.0 - k11
+        m00 = a00 * p00 + a01 * p10
+        m01 = a00 * p01 + a01 * p11
+        m10 = a10 * p00 + a11 * p10
+        m11 = a10 * p01 + a11 * p11
+        kr00, kr01, kr10, kr11 = k00 * r0, k01 * r1, k10 * r0, k11 * r1
+        self._p00[i] = (m00 * a00 + m01 * a01) + (kr00 * k00 + kr01 * k01)
+        self._p01[i] = (m00 * a10 + m01 * a11) + (kr00 * k10 + kr01 * k11)
+        self._p10[i] = (m10 * a00 + m11 * a01) + (kr10 * k00 + kr11 * k01)
+        self._p11[i] = (m10 * a10 + m11 * a11) + (kr10 * k10 + kr11 * k11)
+
+    def _update1(self, i: int, z0: float) -> None:
+        """Angle only: H = [1, 0], R = [r_φ]; K = P Hᵀ / S; Joseph form."""
+        r0 = self.r_angle
+        p00, p01, p10, p11 = self._p00[i], self._p01[i], self._p10[i], self._p11[i]
+        si = 1.0 / (p00 + r0)
+        k0, k1 = p00 * si, p10 * si
+        x0 = self._x0[i]
+        y = z0 - x0
+        self._x0[i] = x0 + k0 * y
+        self._x1[i] = self._x1[i] + k1 * y
+        a00, a10 = 1.0 - k0, -k1  # I − K H = [[a00, 0], [a10, 1]]
+        m00, m01 = a00 * p00, a00 * p01
+        m10, m11 = a10 * p00 + p10, a10 * p01 + p11
+        kr0, kr1 = k0 * r0, k1 * r0
+        self._p00[i] = m00 * a00 + kr0 * k0
+        self._p01[i] = (m00 * a10 + m01) + kr0 * k1
+        self._p10[i] = m10 * a00 + kr1 * k0
+        self._p11[i] = (m10 * a10 + m11) + kr1 * k1
+
+    def _publish(self, i: int, phi_meas: float) -> None:
+        x0, x1 = self._x0[i], self._x1[i]
+        self.angle_l[i] = x0
+        self.omega_l[i] = x1
+        self.angle_meas_l[i] = phi_meas
+        self.angle[i] = x0
+        self.omega[i] = x1
+        self.angle_meas[i] = phi_meas
+
+
+class FilterpyWheelEstimator(_WheelFilterModel):
+    """The same three wheel filters on filterpy's :class:`~filterpy.kalman.KalmanFilter` objects: the reference.
+
+    Same interface as :class:`WheelStateEstimator`; F, B, Q are shared buffers the filters hold, rebuilt in
+    place by the same rule. filterpy allocates its x, P, K, S, y… on every predict/update, so this one is
+    for tests and benchmarks, not the loop.
+    """
+
+    def __init__(self, params: RobotParams, **kw: float | int | bool | None) -> None:
+        from filterpy.kalman import KalmanFilter
+
+        super().__init__(params, **kw)  # type: ignore[arg-type]
+        self._F = np.eye(2)
+        self._Q = np.zeros((2, 2))
+        self._B = [np.zeros((2, 3)) for _ in range(3)]
+        self._u = np.zeros(3)
+        self._z2 = np.zeros(2)
+        self._z1 = np.zeros(1)
+        self._H2 = np.eye(2)
+        self._H1 = np.array([[1.0, 0.0]])
+        self._R2 = np.diag([self.r_angle, self.r_speed])
+        self._R1 = np.array([[self.r_angle]])
+        self._kf = []
+        for i in range(3):
+            kf = KalmanFilter(dim_x=2, dim_z=2, dim_u=3)
+            kf.x = np.zeros(2)  # 1-D state: z, u and B·u stay 1-D, no (2,1)+(2,) broadcasting
+            kf.F = self._F
+            kf.Q = self._Q
+            kf.B = self._B[i]
+            kf.H = self._H2
+            kf.R = self._R2
+            self._kf.append(kf)
+        self._set_dt(1e-3)
+
+    @property
+    def filters(self) -> tuple:
+        """The three filterpy filters (read their ``x``, ``P``, ``K``, ``y``; do not rebind F, B, Q)."""
+        return self._kf[0], self._kf[1], self._kf[2]
+
+    @property
+    def x(self) -> np.ndarray:
+        return np.array([kf.x for kf in self._kf])
+
+    @property
+    def P(self) -> np.ndarray:
+        return np.array([kf.P for kf in self._kf])
+
+    @property
+    def x_prior(self) -> np.ndarray:
+        return np.array([kf.x_prior for kf in self._kf])
+
+    def _set_dt(self, dt: float) -> None:
+        """Rebuild F, B, Q in place for the period dt [s] (the filters hold references to them)."""
+        self._dt = dt
+        self._F[0, 1] = dt
+        q = self.accel_psd
+        self._Q[0, 0] = q * dt**3 / 3.0
+        self._Q[0, 1] = self._Q[1, 0] = q * dt**2 / 2.0
+        self._Q[1, 1] = q * dt
+        h = 0.5 * dt * dt
+        for i in range(3):
+            B, m = self._B[i], self.Mw_r[i]
+            np.multiply(m, h, out=B[0])
+            np.multiply(m, dt, out=B[1])
+
+    def start(self, wheel_angle: FloatSeq, omega0: FloatSeq, wheel_speed: FloatSeq | None = None) -> None:
+        for i in range(3):
+            kf = self._kf[i]
+            phi = float(wheel_angle[i])
+            kf.x = np.array([phi, float(omega0[i])])
+            kf.P = np.diag([self.angle_sigma**2, self.init_speed_sigma**2])
+            if wheel_speed is not None:
+                self._z2[0] = phi
+                self._z2[1] = wheel_speed[i]
+                kf.update(self._z2, self._R2, self._H2)
+            self.angle_meas[i] = phi
+            self.angle[i] = kf.x[0]
+            self.omega[i] = kf.x[1]
+
+    def update(
+        self,
+        dt: float,
+        wheel_angle: FloatSeq,
+        wheel_speed: FloatSeq | None,
+        tau: FloatSeq,
+        fresh: Sequence[bool] | np.ndarray | None = None,
+    ) -> None:
         u = self._u
         u[0] = tau[0]
         u[1] = tau[1]
@@ -262,29 +511,36 @@ class OmniOdometry:
 
     (the third row does not depend on θ, so Δθ and θ_mid are exact). The pose integrates measured angle
     increments: speed noise never enters it, and quantisation errors do not accumulate along a straight line.
-    θ is not wrapped.
+    θ is not wrapped. P(θ) rows are [−sin(θ+α_i), cos(θ+α_i), L] (eq. 2), computed on floats.
 
     Parameters
     ----------
     params : RobotParams
         Nominal parameters (r, L).
+
+    Attributes
+    ----------
+    x1, x2 : ndarray, shape (3,)
+        Pose [x, y, θ] [m, m, rad] and velocity [vx, vy, ω] [m/s, m/s, rad/s] (world frame), in place.
+    x1_l, x2_l : list of float
+        The same as Python lists (what the loop hands to the controller and the supervisor).
     """
 
     def __init__(self, params: RobotParams) -> None:
         self.r = params.r
         self.L = params.L
-        #: Pose x1 = [x, y, θ] [m, m, rad] and velocity x2 = [vx, vy, ω] [m/s, m/s, rad/s] (world frame).
         self.x1 = np.zeros(3)
         self.x2 = np.zeros(3)
-        self._phi_prev = np.zeros(3)
-        self._P = np.zeros((3, 3))
+        self.x1_l = [0.0] * 3
+        self.x2_l = [0.0] * 3
+        self._phi_prev = [0.0] * 3
 
     def reset(self, x1_0: FloatSeq, wheel_angle: FloatSeq) -> None:
         """Start from pose ``x1_0`` with the wheels at ``wheel_angle`` [rad, unwrapped]; velocity zero."""
         for i in range(3):
-            self.x1[i] = x1_0[i]
-            self._phi_prev[i] = wheel_angle[i]
-            self.x2[i] = 0.0
+            self.x1[i] = self.x1_l[i] = float(x1_0[i])
+            self._phi_prev[i] = float(wheel_angle[i])
+            self.x2[i] = self.x2_l[i] = 0.0
 
     def update(self, wheel_angle: FloatSeq, wheel_speed: FloatSeq) -> None:
         """Advance the pose by the angle increments since the last call, and set the velocity.
@@ -296,30 +552,55 @@ class OmniOdometry:
         wheel_speed : sequence of 3 float
             Wheel speeds ω_w [rad/s] (filtered).
         """
-        r, L, P, x1, prev = self.r, self.L, self._P, self.x1, self._phi_prev
-        d0 = wheel_angle[0] - prev[0]
-        d1 = wheel_angle[1] - prev[1]
-        d2 = wheel_angle[2] - prev[2]
-        prev[0] = wheel_angle[0]
-        prev[1] = wheel_angle[1]
-        prev[2] = wheel_angle[2]
+        r, L, x1, prev = self.r, self.L, self.x1_l, self._phi_prev
+        a0, a1, a2 = float(wheel_angle[0]), float(wheel_angle[1]), float(wheel_angle[2])
+        d0 = a0 - prev[0]
+        d1 = a1 - prev[1]
+        d2 = a2 - prev[2]
+        prev[0] = a0
+        prev[1] = a1
+        prev[2] = a2
         dtheta = r / (3.0 * L) * (d0 + d1 + d2)
-        wheel_matrix(x1[2] + 0.5 * dtheta, L, out=P)
+        th = x1[2] + 0.5 * dtheta
+        st, ct = math.sin(th), math.cos(th)
+        # sin(θ+α) = sθ cα + cθ sα, cos(θ+α) = cθ cα − sθ sα (α_0 = 0)
+        s1 = st * _COS_A[1] + ct * _SIN_A[1]
+        c1 = ct * _COS_A[1] - st * _SIN_A[1]
+        s2 = st * _COS_A[2] + ct * _SIN_A[2]
+        c2 = ct * _COS_A[2] - st * _SIN_A[2]
         k = 2.0 * r / 3.0
-        x1[0] += k * (P[0, 0] * d0 + P[1, 0] * d1 + P[2, 0] * d2)
-        x1[1] += k * (P[0, 1] * d0 + P[1, 1] * d1 + P[2, 1] * d2)
-        x1[2] += dtheta
-        self.velocity(x1[2], wheel_speed, out=self.x2)
+        x = x1[0] + k * (-st * d0 - s1 * d1 - s2 * d2)
+        y = x1[1] + k * (ct * d0 + c1 * d1 + c2 * d2)
+        theta = x1[2] + dtheta
+        x1[0] = x
+        x1[1] = y
+        x1[2] = theta
+        out = self.x1
+        out[0] = x
+        out[1] = y
+        out[2] = theta
+        self._velocity(theta, float(wheel_speed[0]), float(wheel_speed[1]), float(wheel_speed[2]))
+
+    def _velocity(self, theta: float, w0: float, w1: float, w2: float) -> None:
+        r, L = self.r, self.L
+        st, ct = math.sin(theta), math.cos(theta)
+        s1 = st * _COS_A[1] + ct * _SIN_A[1]
+        c1 = ct * _COS_A[1] - st * _SIN_A[1]
+        s2 = st * _COS_A[2] + ct * _SIN_A[2]
+        c2 = ct * _COS_A[2] - st * _SIN_A[2]
+        k = 2.0 * r / 3.0
+        vx = k * (-st * w0 - s1 * w1 - s2 * w2)
+        vy = k * (ct * w0 + c1 * w1 + c2 * w2)
+        w = r / (3.0 * L) * (w0 + w1 + w2)
+        x2, out = self.x2_l, self.x2
+        x2[0] = out[0] = vx
+        x2[1] = out[1] = vy
+        x2[2] = out[2] = w
 
     def velocity(self, theta: float, wheel_speed: FloatSeq, out: np.ndarray) -> np.ndarray:
-        """q̇ = r P(θ)⁻¹ ω_w = r diag(2/3, 2/3, 1/(3L²)) P(θ)ᵀ ω_w, written into ``out``."""
-        P, r, L = self._P, self.r, self.L
-        w0, w1, w2 = wheel_speed[0], wheel_speed[1], wheel_speed[2]
-        wheel_matrix(theta, L, out=P)
-        k = 2.0 * r / 3.0
-        out[0] = k * (P[0, 0] * w0 + P[1, 0] * w1 + P[2, 0] * w2)
-        out[1] = k * (P[0, 1] * w0 + P[1, 1] * w1 + P[2, 1] * w2)
-        out[2] = r / (3.0 * L) * (w0 + w1 + w2)
+        """q̇ = r P(θ)⁻¹ ω_w = r diag(2/3, 2/3, 1/(3L²)) P(θ)ᵀ ω_w, written into ``out`` (and ``x2``)."""
+        self._velocity(float(theta), float(wheel_speed[0]), float(wheel_speed[1]), float(wheel_speed[2]))
+        out[0], out[1], out[2] = self.x2_l
         return out
 
 
@@ -330,7 +611,7 @@ class StateEstimator:
     ----------
     params : RobotParams
         Nominal robot parameters.
-    wheels : WheelStateEstimator, optional
+    wheels : WheelStateEstimator or FilterpyWheelEstimator, optional
         A configured wheel estimator (encoder, gear ratio, noise); default ``WheelStateEstimator(params)``.
 
     Attributes
@@ -339,20 +620,30 @@ class StateEstimator:
         Estimated pose [x, y, θ] [m, m, rad], updated in place.
     x2 : ndarray, shape (3,)
         Estimated velocity [vx, vy, ω] [m/s, m/s, rad/s], updated in place.
+    x1_l, x2_l : list of float
+        The same as Python lists, updated in place (read them on the hot path: no numpy scalars).
     wheels : WheelStateEstimator
     odometry : OmniOdometry
     """
 
-    def __init__(self, params: RobotParams, wheels: WheelStateEstimator | None = None) -> None:
+    def __init__(
+        self, params: RobotParams, wheels: WheelStateEstimator | FilterpyWheelEstimator | None = None
+    ) -> None:
         self.params = params
         self.wheels = WheelStateEstimator(params) if wheels is None else wheels
         self.odometry = OmniOdometry(params)
         self.x1 = self.odometry.x1
         self.x2 = self.odometry.x2
+        self.x1_l = self.odometry.x1_l
+        self.x2_l = self.odometry.x2_l
         self._x1_0 = np.zeros(3)
         self._omega0 = np.zeros(3)
         self._t_prev = 0.0
         self._started = False
+        # the wheel estimator's lists where it has them (no numpy scalars), its arrays otherwise
+        w = self.wheels
+        self._meas = getattr(w, "angle_meas_l", w.angle_meas)
+        self._omega = getattr(w, "omega_l", w.omega)
 
     def reset(self, x1_0: FloatSeq, x2_0: FloatSeq) -> None:
         """Set the initial pose and velocity; the next :meth:`update` takes the first reading.
@@ -368,8 +659,9 @@ class StateEstimator:
         P = wheel_matrix(float(x1_0[2]), p.L)
         self._omega0[:] = P @ np.asarray(x2_0, float) / p.r
         self._x1_0[:] = x1_0
-        self.x1[:] = x1_0
-        self.x2[:] = x2_0
+        for i in range(3):
+            self.x1[i] = self.x1_l[i] = float(x1_0[i])
+            self.x2[i] = self.x2_l[i] = float(x2_0[i])
         self._started = False
 
     def update(
@@ -406,4 +698,4 @@ class StateEstimator:
             return
         wheels.update(t - self._t_prev, wheel_angle, wheel_speed, tau_cmd, fresh)
         self._t_prev = t
-        self.odometry.update(wheels.angle_meas, wheels.omega)
+        self.odometry.update(self._meas, self._omega)

@@ -19,7 +19,13 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from firmware_py import estimator as estimator_module
-from firmware_py.estimator import OmniOdometry, StateEstimator, WheelStateEstimator, wheel_input_matrix
+from firmware_py.estimator import (
+    FilterpyWheelEstimator,
+    OmniOdometry,
+    StateEstimator,
+    WheelStateEstimator,
+    wheel_input_matrix,
+)
 from firmware_py.model import ReducedModel, RobotParams, input_matrix, wheel_matrix
 
 PAPER = RobotParams(m=10.0, Iv=20.0, Iw=0.1, r=0.1, L=0.5, c=0.01, k=1.0)  # CONTROL.md §5
@@ -258,7 +264,7 @@ def test_velocity_rms_with_speed_measurement(traj: Trajectory) -> None:
     rms = rms_after(run.x2 - traj.qd, traj.t)
     raw = body_sigma_from_wheel(SPEED_SIGMA, PAPER)
     assert np.all(rms < raw / 2.5), (rms, raw)
-    sigma_kf = math.sqrt(max(kf.P[1, 1] for kf in run.est.wheels.filters))
+    sigma_kf = math.sqrt(run.est.wheels.P[:, 1, 1].max())
     assert np.all(rms < body_sigma_from_wheel(sigma_kf, PAPER)), (rms, sigma_kf)
 
 
@@ -273,7 +279,7 @@ def test_velocity_rms_angle_only(traj: Trajectory) -> None:
     rms = rms_after(run.x2 - traj.qd, traj.t)
     diff_sigma = math.sqrt(2.0) * (2.0 * math.pi / CPR) / math.sqrt(12.0) / 1e-3
     assert np.all(rms < body_sigma_from_wheel(diff_sigma, PAPER) / 10.0), rms
-    sigma_kf = math.sqrt(max(kf.P[1, 1] for kf in run.est.wheels.filters))
+    sigma_kf = math.sqrt(run.est.wheels.P[:, 1, 1].max())
     assert np.all(rms < body_sigma_from_wheel(sigma_kf, PAPER)), (rms, sigma_kf)
 
 
@@ -411,14 +417,14 @@ def test_dji_unwrap_survives_dropped_frames() -> None:
 def test_dt_rebuild_only_when_dt_changes() -> None:
     wheels = WheelStateEstimator(PAPER, dt_rtol=0.02)
     wheels.start([0.0] * 3, [0.0] * 3)
-    F = wheels.filters[0].F
     wheels.update(1.01e-3, [0.0] * 3, None, [0.1, 0.0, 0.0])
-    assert F[0, 1] == 1e-3  # within 2 %: kept
+    assert wheels.F[0, 1] == 1e-3  # within 2 %: kept
     wheels.update(3e-3, [0.0] * 3, None, [0.1, 0.0, 0.0])
-    assert F[0, 1] == 3e-3  # rebuilt in place: the filter still holds the same array
-    assert wheels.filters[0].F is F
-    np.testing.assert_allclose(wheels.filters[1].B[1], 3e-3 * wheels.Mw_r[1])
-    np.testing.assert_allclose(wheels.filters[2].B[0], 0.5 * 9e-6 * wheels.Mw_r[2])
+    assert wheels.F[0, 1] == 3e-3  # rebuilt
+    np.testing.assert_allclose(wheels.B(1)[1], 3e-3 * wheels.Mw_r[1])
+    np.testing.assert_allclose(wheels.B(2)[0], 0.5 * 9e-6 * wheels.Mw_r[2])
+    # Q = q [[dt³/3, dt²/2], [dt²/2, dt]], q = accel_psd = 0.1
+    np.testing.assert_allclose(wheels.Q, 0.1 * np.array([[9e-9, 4.5e-6], [4.5e-6, 3e-3]]), rtol=1e-12)
 
 
 def test_prediction_is_exact_for_constant_torque() -> None:
@@ -434,9 +440,9 @@ def test_prediction_is_exact_for_constant_torque() -> None:
     for dt in (1e-3, 1e-3, 2.5e-3, 0.7e-3, 10e-3):
         phi0, w0 = wheels.angle.copy(), wheels.omega.copy()
         wheels.update(dt, rng.normal(0, 1, 3), rng.normal(0, 1, 3), tau)
-        for i, kf in enumerate(wheels.filters):
+        for i in range(3):
             expected = [phi0[i] + dt * w0[i] + 0.5 * dt * dt * a[i], w0[i] + dt * a[i]]
-            np.testing.assert_allclose(kf.x_prior, expected, rtol=1e-12, atol=1e-15)
+            np.testing.assert_allclose(wheels.x_prior[i], expected, rtol=1e-12, atol=1e-15)
 
 
 def test_no_memory_growth_over_10000_updates(traj: Trajectory) -> None:
