@@ -48,18 +48,27 @@ class LevantDifferentiator:
             self.zeta1[i] = float(alpha0[i])
             self.zeta2[i] = 0.0
 
-    def update(self, alpha: list[float] | tuple[float, ...], Ts: float) -> None:
-        """Advance ζ over one control period Ts with α held fixed (eq. 19, explicit Euler)."""
-        l1, l2, m = self.lambda1, self.lambda2, self.substeps
+    def update(self, alpha: list[float] | tuple[float, ...], Ts: float, substeps: int | None = None) -> None:
+        """Advance ζ over Ts with α held fixed (eq. 19, explicit Euler, ``substeps`` steps of Ts/substeps).
+
+        ``substeps`` defaults to the configured number; a caller integrating a longer period than usual (a
+        skipped control period) passes more, to keep the sub-step length. Allocates nothing.
+        """
+        l1, l2 = self.lambda1, self.lambda2
+        m = self.substeps if substeps is None else substeps
         h = Ts / m
         hl1, hl2 = h * l1, h * l2
         sqrt = math.sqrt
         z1s, z2s = self.zeta1, self.zeta2
-        for i in range(self.n):
+        n = self.n
+        i = 0
+        while i < n:  # while loops: a range object per loop would be allocated on every call
             z1 = z1s[i]
             z2 = z2s[i]
             a = alpha[i]
-            for _ in range(m):
+            j = 0
+            while j < m:
+                j += 1
                 e = z1 - a  # eq. 19
                 if e > 0.0:
                     z1 += h * z2 - hl1 * sqrt(e)  # ζ̇1 = ν = −λ1 |e|^½ sign(e) + ζ2
@@ -71,3 +80,4 @@ class LevantDifferentiator:
                     z1 += h * z2
             z1s[i] = z1
             z2s[i] = z2
+            i += 1

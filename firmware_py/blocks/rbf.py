@@ -1,7 +1,10 @@
 """RBF network F̂_i = Ŵ_iᵀ S(Z) (eq. 16–18) and its σ-modified adaptive law (eq. 29).
 
 S_j(Z) = exp(−‖Z − μ_j‖² / η²), one weight vector Ŵ_i ∈ R^N per output channel, Z = x2.
-All arrays are allocated in the constructor; :meth:`basis`, :meth:`output` and :meth:`adapt` write in place.
+All arrays are allocated in the constructor; :meth:`basis`, :meth:`output` and :meth:`adapt` write in place and
+allocate nothing: every numpy call has operands of one shape, or 0-d arrays, or is a matrix product (a
+broadcast ufunc such as ``centres − Z`` would allocate an iterator on every call). The results are the same
+bits as the direct broadcast expressions (``tests/test_blocks.py``).
 """
 
 from __future__ import annotations
@@ -37,21 +40,43 @@ class RBFNetwork:
         self.S = np.zeros(N)  # S(Z)
         self.F_hat = np.zeros(n_out)  # Ŵᵀ S
         self._D = np.empty((N, dim))
+        self._D_cols = [self._D[:, k] for k in range(dim)]
         self._q = np.empty(N)
         self._dW = np.empty((n_out, N))
+        self._ones = np.ones((N, 1))
+        self._Z = np.zeros((1, dim))  # the input, as a row
+        self._Zrep = np.empty((N, dim))  # every row = Z
+        self._S_row = self.S.reshape(1, N)
+        self._k_eta = np.array(self.neg_inv_eta2)  # 0-d: scalar operands without conversion
+        self._k_gain = np.array(0.0)
+        self._k_decay = np.array(0.0)
+        self._s_src: np.ndarray | None = None
+        self._s_col = np.zeros((n_out, 1))
 
     def reset(self, W0: float = 0.0) -> None:
         self.W.fill(W0)
         self.S.fill(0.0)
         self.F_hat.fill(0.0)
 
-    def basis(self, Z: np.ndarray) -> np.ndarray:
-        """S(Z) into ``self.S`` (eq. 17)."""
-        np.subtract(self.centres, Z, out=self._D)
-        np.square(self._D, out=self._D)
-        np.add.reduce(self._D, axis=1, out=self._q)
-        np.multiply(self._q, self.neg_inv_eta2, out=self._q)
-        np.exp(self._q, out=self.S)
+    def basis(self, Z: np.ndarray | list[float]) -> np.ndarray:
+        """S(Z) into ``self.S`` (eq. 17): S_j = exp(−‖Z − μ_j‖² / η²)."""
+        z, dim = self._Z[0], self.dim
+        k = 0
+        while k < dim:  # (no range object: nothing allocated)
+            z[k] = Z[k]
+            k += 1
+        np.dot(self._ones, self._Z, out=self._Zrep)  # Zrep_j = 1 · Z (exact)
+        D = self._D
+        np.subtract(self.centres, self._Zrep, out=D)  # μ_j − Z
+        np.square(D, out=D)
+        cols, q = self._D_cols, self._q
+        np.copyto(q, cols[0])
+        k = 1
+        while k < dim:
+            np.add(q, cols[k], out=q)  # Σ_k (…)², in the order of np.add.reduce over a row
+            k += 1
+        np.multiply(q, self._k_eta, out=q)
+        np.exp(q, out=self.S)
         return self.S
 
     def output(self) -> np.ndarray:
@@ -60,8 +85,17 @@ class RBFNetwork:
         return self.F_hat
 
     def adapt(self, s: np.ndarray, Gamma: float, sigma: float, dt: float) -> None:
-        """One Euler step of dŴ_i/dt = Γ (S(Z) s_i − σ Ŵ_i) (eq. 29), for all channels i at once."""
-        np.multiply.outer(s, self.S, out=self._dW)
-        np.multiply(self._dW, dt * Gamma, out=self._dW)
-        np.multiply(self.W, 1.0 - dt * Gamma * sigma, out=self.W)
-        np.add(self.W, self._dW, out=self.W)
+        """One Euler step of dŴ_i/dt = Γ (S(Z) s_i − σ Ŵ_i) (eq. 29), for all channels i at once.
+
+        ``s`` is an array of ``n_out`` values; pass the same array every call (its column view is kept).
+        """
+        if s is not self._s_src:
+            self._s_src = s
+            self._s_col = s.reshape(-1, 1)
+        dW = self._dW
+        np.dot(self._s_col, self._S_row, out=dW)  # s_i S_j: the outer product, exactly
+        self._k_gain[()] = dt * Gamma
+        self._k_decay[()] = 1.0 - dt * Gamma * sigma
+        np.multiply(dW, self._k_gain, out=dW)
+        np.multiply(self.W, self._k_decay, out=self.W)
+        np.add(self.W, dW, out=self.W)

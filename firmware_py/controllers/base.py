@@ -8,6 +8,7 @@ views (``z1``, ``z2``, ``alpha``, ``zeta2``, ``F_hat``, ``rho_hat``, ``lam``, ``
 from __future__ import annotations
 
 from abc import ABC, abstractmethod
+from collections.abc import Sequence
 from typing import ClassVar
 
 import numpy as np
@@ -82,8 +83,13 @@ class Controller(ABC):
         self.breach_reason = ""
 
     @abstractmethod
-    def step(self, t: float, x1: np.ndarray, x2: np.ndarray) -> np.ndarray:
-        """One control period: measured x1 = q, x2 = q̇ (float arrays of 3) → wheel torques ``self.tau``."""
+    def step(self, t: float, x1: Sequence[float], x2: Sequence[float], dt: float | None = None) -> np.ndarray:
+        """One control period: measured x1 = q, x2 = q̇ (3 floats each) → wheel torques ``self.tau``.
+
+        ``dt`` [s]: the real time this step stands for (the loop's measured period, bounded by the loop);
+        None means Ts. Controllers with integrators advance them by ``dt``. With x1, x2 as Python lists the
+        step allocates nothing.
+        """
 
     def _safe(self, reason: str) -> np.ndarray:
         """Safe state: zero torque, latched (CONTROL.md §3, 'go to the safe state')."""

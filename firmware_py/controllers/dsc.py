@@ -9,6 +9,7 @@ the quadratic one uses s → z2, Ψ → z1, has no −½ s and no k3 λ terms an
 from __future__ import annotations
 
 import math
+from collections.abc import Sequence
 from typing import ClassVar
 
 import numpy as np
@@ -54,6 +55,9 @@ class DSCController(Controller):
         self._s = [0.0] * 3
         self._psi = [0.0] * 3
         self._u = [0.0] * 3
+        self._q = [0.0] * 3  # x1 as floats
+        self._qd = [0.0] * 3  # x2 as floats (the network's input Z)
+        self._Fh = [0.0] * 3  # F̂ as floats
         o = _O["s"]
         self._s_arr = self.signals[o : o + 3]  # s as an array view for the vectorised adaptive law
         self.rho = self.rho0
@@ -67,16 +71,25 @@ class DSCController(Controller):
         self.rho = self.rho0
         self._first = True
 
-    def step(self, t: float, x1: np.ndarray, x2: np.ndarray) -> np.ndarray:
+    def step(self, t: float, x1: Sequence[float], x2: Sequence[float], dt: float | None = None) -> np.ndarray:
+        """One control step (CONTROL.md §3) at time t; the integrators advance by ``dt`` (default Ts).
+
+        ``dt`` is the period this step stands for: the time since the previous step as the loop measured it,
+        so that a skipped period is a longer step for the differentiator (eq. 19), the adaptive laws (eq. 29)
+        and the auxiliary system (eq. 23) instead of silently slowing their clocks. The caller bounds it.
+        Allocates nothing when x1, x2 are lists (numpy arrays work too: their elements become numpy scalars).
+        """
         if self.breach:
             return self.tau
         xd, vd = self.ref.evaluate(t)
-        q = x1.tolist()
-        qd = x2.tolist()
+        q, qd = self._q, self._qd
+        q[0], q[1], q[2] = x1[0], x1[1], x1[2]
+        qd[0], qd[1], qd[2] = x2[0], x2[1], x2[2]
         k1, kb1sq, kb2sq = self.k1, self.kb1sq, self.kb2sq
         z1, z2, alpha, s, psi = self._z1, self._z2, self._alpha, self._s, self._psi
         barrier = self.barrier
-        for i in range(3):
+        i = 0
+        while i < 3:  # (while, not for-range: no iterator object per step)
             # Step 1
             e1 = q[i] - xd[i]  # z1 = x1 − x1d
             a = vd[i] - k1[i] * e1  # eq. 11: α = ẋ1d − K1 z1
@@ -94,25 +107,30 @@ class DSCController(Controller):
             else:
                 s[i] = e2  # eq. 47: s → z2
                 psi[i] = e1  # eq. 47: Ψ → z1
+            i += 1
         if self._first:
             self.diff.reset(alpha)  # ζ1(0) = α(0), ζ2(0) = 0
             self._first = False
         zeta2 = self.diff.zeta2  # ζ2 ≈ α̇ (eq. 19)
         # RBF network (eq. 16–18), Z = x2
-        self.net.basis(x2)
-        Fh = self.net.output().tolist()
+        self.net.basis(qd)
+        Fh_arr = self.net.output()
+        Fh = self._Fh
+        Fh[0], Fh[1], Fh[2] = Fh_arr.item(0), Fh_arr.item(1), Fh_arr.item(2)
         # Control law
         rho, eps, k2, k3, hs = self.rho, self.eps, self.k2, self.k3, self.half_s
         lam = self.aux.lam
         u = self._u
         tanh = math.tanh
         st = 0.0
-        for i in range(3):
+        i = 0
+        while i < 3:
             si = s[i]
             th = tanh(si / eps)
             st += si * th
             # eq. 26: u = ζ2 − k2 z2 − ½ s − Ψ − Ŵᵀ S − ρ̂ tanh(s/ε) + k3 λ   (eq. 47: hs = k3 = 0, s = z2)
             u[i] = zeta2[i] - k2[i] * z2[i] - hs * si - psi[i] - Fh[i] - rho * th + k3[i] * lam[i]
+            i += 1
         theta = q[2]
         if not theta - theta == 0.0:  # θ NaN/±Inf (eq. 47 has no barrier to catch it): G⁻¹(θ) is undefined
             self._log(xd, vd)
@@ -132,30 +150,42 @@ class DSCController(Controller):
         sig[o], sig[o + 1], sig[o + 2] = v0, v1, v2
         # Adaptive laws (eq. 29), explicit Euler
         self._s_arr[0], self._s_arr[1], self._s_arr[2] = s[0], s[1], s[2]
-        Ts = self.Ts
+        Ts = self.Ts if dt is None else dt  # the period this step integrates over
         self.net.adapt(self._s_arr, self.Gamma, self.sigma, Ts)  # dŴ_i/dt = Γ (S s_i − σ Ŵ_i)
         self.rho = rho + Ts * self.gamma_rho * (st - self.sigma_rho * rho)  # dρ̂/dt = γ_ρ (Σ s tanh(s/ε) − σ_ρ ρ̂)
         # Auxiliary system (eq. 23), Δτ = τ − v
         if self.saturating:
             self.aux.update(theta, t0 - v0, t1 - v1, t2 - v2, Ts)
-        # Dynamic surface: advance the differentiator with this period's α (eq. 19)
-        self.diff.update(alpha, Ts)
+        # Dynamic surface: advance the differentiator with this period's α (eq. 19); a longer period keeps
+        # the sub-step length (up to 4× the sub-steps, then longer sub-steps)
+        if dt is None:
+            self.diff.update(alpha, Ts)
+        else:
+            self.diff.update(alpha, Ts, self._diff_substeps(Ts))
         self._log(xd, vd)
         return tau
+
+    def _diff_substeps(self, dt: float) -> int:
+        """Sub-steps of the differentiator for a period dt: the configured number per Ts, at most 4× that."""
+        n = self.diff.substeps
+        r = dt / self.Ts
+        if r <= 1.5:
+            return n
+        return n * (2 if r <= 2.5 else (3 if r <= 3.5 else 4))
 
     def _log(self, xd: tuple[float, ...], vd: tuple[float, ...]) -> None:
         """Copy this step's internals into ``signals`` (3 floats per write; no allocation)."""
         sig = self.signals
-        lam, zeta2, Fh = self.aux.lam, self.diff.zeta2, self.net.F_hat
-        for i in range(3):
-            sig[i] = xd[i]
-            sig[3 + i] = vd[i]
-            sig[6 + i] = self._z1[i]
-            sig[9 + i] = self._z2[i]
-            sig[12 + i] = self._alpha[i]
-            sig[15 + i] = zeta2[i]
-            sig[24 + i] = lam[i]
-        sig[21:24] = Fh
+        lam, zeta2, Fh = self.aux.lam, self.diff.zeta2, self._Fh
+        z1, z2, alpha = self._z1, self._z2, self._alpha
+        sig[0], sig[1], sig[2] = xd
+        sig[3], sig[4], sig[5] = vd
+        sig[6], sig[7], sig[8] = z1[0], z1[1], z1[2]
+        sig[9], sig[10], sig[11] = z2[0], z2[1], z2[2]
+        sig[12], sig[13], sig[14] = alpha[0], alpha[1], alpha[2]
+        sig[15], sig[16], sig[17] = zeta2[0], zeta2[1], zeta2[2]
+        sig[21], sig[22], sig[23] = Fh[0], Fh[1], Fh[2]
+        sig[24], sig[25], sig[26] = lam[0], lam[1], lam[2]
         sig[33] = self.rho
 
 
