@@ -45,6 +45,8 @@ M3508_GEAR_RATIO = 3591.0 / 187.0
 M3508_OUTPUT_TORQUE_CONSTANT = 0.3
 
 _TAU = 2.0 * math.pi
+_TURN = float(ANGLE_COUNTS)  # as floats: an int expression above 256 would make a new object each time
+_HALF_TURN = _TURN / 2.0
 _RAD_PER_COUNT = _TAU / ANGLE_COUNTS
 _RAD_S_PER_RPM = _TAU / 60.0
 #: Unwrapping uses the reported speeds only across gaps shorter than this [s].
@@ -120,6 +122,33 @@ def decode_feedback(data: bytes | bytearray) -> tuple[int, int, int, int]:
     return _FEEDBACK_U8.unpack_from(data)
 
 
+def _feedback_fields(data: bytes | bytearray) -> tuple[float, float, float, float]:
+    """:func:`decode_feedback` as whole-number floats, read byte by byte: struct would make an int object for
+    every field above 256 (the hot path's allocations); floats come from CPython's free list."""
+    angle = data[0] * 256.0 + data[1]
+    rpm = data[2] * 256.0 + data[3]
+    current = data[4] * 256.0 + data[5]
+    if rpm >= 32768.0:
+        rpm -= 65536.0
+    if current >= 32768.0:
+        current -= 65536.0
+    return angle, rpm, current, float(data[6])
+
+
+def _round(x: float) -> float:
+    """round(x) (half to even) as a float, without an int object."""
+    return x - math.remainder(x, 1.0)
+
+
+def _put_i16_be(buf: bytearray, offset: int, value: float) -> None:
+    """Write the whole-number float ``value`` (−32768..32767) as a big-endian int16, as ``>h`` would."""
+    if value < 0.0:
+        value += 65536.0
+    hi = value // 256.0
+    buf[offset] = int(hi)  # 0..255: CPython's cached small ints, nothing allocated
+    buf[offset + 1] = int(value - hi * 256.0)
+
+
 class DJIProtocol(MotorProtocol):
     """C620-class ESCs commanded in current; torque ↔ current via each wheel's torque constant.
 
@@ -163,10 +192,10 @@ class DJIProtocol(MotorProtocol):
         self._slots: list[tuple[bytearray, int, float]] = []  # (frame data, byte offset, raw per N·m)
         self._index: dict[int, int] = {}
         self._torque_constant: list[float] = []
-        # multi-turn unwrapping state, per wheel
-        self._count: list[int] = []
-        self._prev_raw: list[int] = []
-        self._prev_rpm: list[int] = []
+        # multi-turn unwrapping state, per wheel (whole numbers as floats: no int objects in the cycle)
+        self._count: list[float] = []
+        self._prev_raw: list[float] = []
+        self._prev_rpm: list[float] = []
         self._prev_t: list[float] = []
 
     def _configure(self, wheels: tuple[WheelConfig, ...]) -> None:
@@ -195,32 +224,34 @@ class DJIProtocol(MotorProtocol):
         self._torque_constant = [float(w.torque_constant) for w in wheels]  # type: ignore[arg-type]
         self._index = {feedback_id(w.node_id): i for i, w in enumerate(wheels)}
         n = len(wheels)
-        self._count = [0] * n
-        self._prev_raw = [-1] * n
-        self._prev_rpm = [0] * n
+        self._count = [0.0] * n
+        self._prev_raw = [-1.0] * n
+        self._prev_rpm = [0.0] * n
         self._prev_t = [math.nan] * n
 
     def reset(self) -> None:
         n = self.n_wheels
-        self._count = [0] * n
-        self._prev_raw = [-1] * n
-        self._prev_rpm = [0] * n
+        self._count = [0.0] * n
+        self._prev_raw = [-1.0] * n
+        self._prev_rpm = [0.0] * n
         self._prev_t = [math.nan] * n
 
     def torque_messages(self, torques_motor_Nm: Sequence[float]) -> list[can.Message]:
-        lim = self._raw_limit
-        pack = _I16.pack_into
+        lim = float(self._raw_limit)
         slots = self._slots
-        assert len(torques_motor_Nm) >= len(slots)
-        for i in range(len(slots)):
+        n = len(slots)
+        assert len(torques_motor_Nm) >= n
+        i = 0
+        while i < n:  # (floats and a while loop: nothing allocated)
             data, offset, raw_per_Nm = slots[i]
             t = torques_motor_Nm[i]
             if math.isfinite(t):
                 x = t * raw_per_Nm
-                raw = lim if x >= lim else (-lim if x <= -lim else round(x))
+                raw = lim if x >= lim else (-lim if x <= -lim else _round(x))
             else:
-                raw = 0
-            pack(data, offset, raw)
+                raw = 0.0
+            _put_i16_be(data, offset, raw)
+            i += 1
         return self._tx
 
     def decode(self, msg: can.Message, out: WheelFeedback) -> int:
@@ -235,7 +266,7 @@ class DJIProtocol(MotorProtocol):
         data = msg.data
         if msg.dlc != 8 or len(data) != 8:
             return REJECT_DLC
-        raw, rpm, current, temperature = _FEEDBACK_U8.unpack_from(data)
+        raw, rpm, current, temperature = _feedback_fields(data)
         if raw >= ANGLE_COUNTS:
             return REJECT_VALUE
         t = msg.timestamp
@@ -244,15 +275,15 @@ class DJIProtocol(MotorProtocol):
             self._count[i] = raw
         else:
             d = raw - prev  # shortest way round: (−4096, 4096]
-            if d > ANGLE_COUNTS // 2:
-                d -= ANGLE_COUNTS
-            elif d <= -ANGLE_COUNTS // 2:
-                d += ANGLE_COUNTS
+            if d > _HALF_TURN:
+                d -= _TURN
+            elif d <= -_HALF_TURN:
+                d += _TURN
             dt = t - self._prev_t[i]
             if self.speed_aided_unwrap and 0.0 < dt < _SPEED_AIDED_MAX_GAP_S:
                 # whole turns missed during a gap: the mean reported speed says how far the rotor went
                 expected = (rpm + self._prev_rpm[i]) * (ANGLE_COUNTS / 120.0) * dt
-                d += ANGLE_COUNTS * round((expected - d) / ANGLE_COUNTS)
+                d += _TURN * _round((expected - d) / _TURN)
             self._count[i] += d
         self._prev_raw[i] = raw
         self._prev_rpm[i] = rpm
@@ -263,7 +294,7 @@ class DJIProtocol(MotorProtocol):
         out.temperature[i] = temperature
         out.stamp[i] = t
         out.fresh[i] = True
-        out.motion_count[i] += 1
+        out.motion_count[i] = out.motion_count.item(i) + 1.0
         return i
 
     def startup_messages(self) -> list[can.Message]:

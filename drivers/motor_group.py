@@ -43,7 +43,8 @@ class MotorGroup:
     send_timeout : float
         Passed to ``bus.send`` in the cycle [s]; a frame that cannot be queued in time is counted as dropped.
     max_drain : int
-        Once every wheel is fresh, ``collect`` reads at most this many further frames already queued.
+        Once every wheel is fresh, ``collect`` reads at most this many further frames already queued (enough
+        for the backlog of a stall of ~0.1 s at 4 frames/ms: older frames must not be left for the next cycle).
 
     Attributes
     ----------
@@ -53,6 +54,10 @@ class MotorGroup:
         Frames sent, received, rejected by the decoder, and not sent (send failed).
     reject_counts : list of int
         Rejected frames per reason, indexed by ``-code`` (see :data:`drivers.protocol.REJECT_REASONS`).
+
+    The cycle (:meth:`send_torques`, :meth:`collect`, :meth:`handle`) allocates nothing of its own: no iterator
+    objects, no numpy scalars, counters kept as floats (what the bus itself allocates is the bus's: python-can's
+    socketcan ``recv`` makes a new Message per frame).
     """
 
     def __init__(
@@ -64,7 +69,7 @@ class MotorGroup:
         clock: Callable[[], float] = time.monotonic,
         kernel_filters: bool | None = None,
         send_timeout: float = 0.0,
-        max_drain: int = 64,
+        max_drain: int = 512,
     ) -> None:
         protocol.configure(wheels)
         self.bus = bus
@@ -79,15 +84,16 @@ class MotorGroup:
         self._speed_scale = [w.speed_scale for w in self.wheels]
         self._inv_torque_scale = [1.0 / s for s in self._torque_scale]
         self._tau_motor = [0.0] * n
-        self._seen_count = [0] * n
+        self._seen_count = [0.0] * n
         self._seen = [False] * n
+        self._n = n
+        self._recv = bus.recv  # bound once (binding it per call would allocate)
+        self._send = bus.send
         #: when set, every frame sent gets this timestamp (a lockstep HIL stamps its simulated time)
         self.tx_timestamp: float | None = None
-        self.tx = 0
-        self.rx = 0
-        self.rejected = 0
-        self.dropped = 0
-        self.reject_counts = [0] * len(REJECT_REASONS)
+        # counters as floats: an int above 256 is a new object each time it changes
+        self._tx = self._rx = self._rejected = self._dropped = 0.0
+        self._reject_counts = [0.0] * len(REJECT_REASONS)
         if kernel_filters is None:
             kernel_filters = bus_filters_in_kernel(bus)
         self.kernel_filters = bool(kernel_filters)
@@ -103,6 +109,28 @@ class MotorGroup:
         self, exc_type: type[BaseException] | None, exc: BaseException | None, tb: TracebackType | None
     ) -> None:
         self.stop()
+
+    # ---- counters ---------------------------------------------------------------------------------
+
+    @property
+    def tx(self) -> int:
+        return int(self._tx)
+
+    @property
+    def rx(self) -> int:
+        return int(self._rx)
+
+    @property
+    def rejected(self) -> int:
+        return int(self._rejected)
+
+    @property
+    def dropped(self) -> int:
+        return int(self._dropped)
+
+    @property
+    def reject_counts(self) -> list[int]:
+        return [int(c) for c in self._reject_counts]
 
     # ---- convenience views -----------------------------------------------------------------------
 
@@ -126,39 +154,47 @@ class MotorGroup:
         """Command wheel torques [N·m]; returns the number of frames sent (failures counted as dropped)."""
         tm = self._tau_motor
         inv = self._inv_torque_scale
-        for i in range(len(tm)):
+        n = self._n
+        i = 0
+        while i < n:  # (while loops: no iterator objects in the cycle)
             tm[i] = tau_wheel[i] * inv[i]
-        send = self.bus.send
+            i += 1
+        send = self._send
         timeout = self._send_timeout
         sent = 0
         ts = self.tx_timestamp
-        for msg in self.protocol.torque_messages(tm):
+        msgs = self.protocol.torque_messages(tm)
+        m = len(msgs)
+        i = 0
+        while i < m:
+            msg = msgs[i]
+            i += 1
             if ts is not None:
                 msg.timestamp = ts
             try:
                 send(msg, timeout)
                 sent += 1
             except can.CanError:
-                self.dropped += 1
-        self.tx += sent
+                self._dropped += 1.0
+        self._tx += sent
         return sent
 
     def handle(self, msg: can.Message) -> int:
         """Decode one received frame; returns the wheel index or a negative reject code."""
-        self.rx += 1
+        self._rx += 1.0
         fb = self.feedback
         i = self.protocol.decode(msg, fb)
         if i < 0:
-            self.rejected += 1
-            self.reject_counts[-i] += 1
+            self._rejected += 1.0
+            self._reject_counts[-i] += 1.0
             return i
-        count = fb.motion_count[i]
+        count = fb.motion_count.item(i)  # (.item: a Python float, not a numpy scalar object)
         if count != self._seen_count[i]:  # a motion frame (not a status frame): convert to the wheel side
             self._seen_count[i] = count
             s = self._speed_scale[i]
-            fb.angle[i] = fb.motor_pos[i] * s
-            fb.speed[i] = fb.motor_vel[i] * s
-            fb.torque[i] = fb.motor_torque[i] * self._torque_scale[i]
+            fb.angle[i] = fb.motor_pos.item(i) * s
+            fb.speed[i] = fb.motor_vel.item(i) * s
+            fb.torque[i] = fb.motor_torque.item(i) * self._torque_scale[i]
             fb.rx_time[i] = self._clock()
         return i
 
@@ -183,10 +219,13 @@ class MotorGroup:
         fb = self.feedback
         fb.fresh.fill(False)
         seen = self._seen
-        for i in range(len(seen)):
+        n = self._n
+        i = 0
+        while i < n:
             seen[i] = False
-        missing = len(seen)
-        recv = self.bus.recv
+            i += 1
+        missing = n
+        recv = self._recv
         clock = self._clock
         drained = 0
         while True:
@@ -240,9 +279,9 @@ class MotorGroup:
             self._send_reliably(msg)
 
     def reset_counters(self) -> None:
-        self.tx = self.rx = self.rejected = self.dropped = 0
-        for i in range(len(self.reject_counts)):
-            self.reject_counts[i] = 0
+        self._tx = self._rx = self._rejected = self._dropped = 0.0
+        for i in range(len(self._reject_counts)):
+            self._reject_counts[i] = 0.0
 
     def _send_reliably(self, msg: can.Message, timeout: float = 0.1) -> bool:
         """Send outside the cycle, retrying a full transmit queue for up to ``timeout`` [s]."""
@@ -252,10 +291,10 @@ class MotorGroup:
         while True:
             try:
                 self.bus.send(msg, 0.01)
-                self.tx += 1
+                self._tx += 1.0
                 return True
             except can.CanError:
                 if self._clock() >= end:
-                    self.dropped += 1
+                    self._dropped += 1.0
                     return False
                 time.sleep(0.001)

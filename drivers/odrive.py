@@ -269,10 +269,11 @@ class ODriveProtocol(MotorProtocol):
 
     def torque_messages(self, torques_motor_Nm: Sequence[float]) -> list[can.Message]:
         data = self._tx_data
-        assert len(torques_motor_Nm) >= len(data)
+        n = len(data)
+        assert len(torques_motor_Nm) >= n
         lim = self._limit
-        pack = _FLOAT_PAD.pack_into
-        for i in range(len(data)):
+        i = 0
+        while i < n:  # (no iterator, no bound method in a local: nothing allocated)
             t = torques_motor_Nm[i]
             if not math.isfinite(t):
                 t = 0.0
@@ -280,7 +281,8 @@ class ODriveProtocol(MotorProtocol):
                 t = lim
             elif t < -lim:
                 t = -lim
-            pack(data[i], 0, t)
+            _FLOAT_PAD.pack_into(data[i], 0, t)
+            i += 1
         return self._tx
 
     def decode(self, msg: can.Message, out: WheelFeedback) -> int:
@@ -299,7 +301,7 @@ class ODriveProtocol(MotorProtocol):
             out.motor_vel[i] = vel * _TAU
             out.stamp[i] = msg.timestamp
             out.fresh[i] = True
-            out.motion_count[i] += 1
+            out.motion_count[i] = out.motion_count.item(i) + 1.0
             return i
         i = self._heartbeat_index.get(arb)
         if i is not None:

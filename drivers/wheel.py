@@ -89,8 +89,9 @@ class WheelFeedback:
         The motor group's clock when that frame was decoded; NaN before the first.
     fresh : ndarray of bool
         Motion feedback received since the motor group last cleared it (start of ``collect``).
-    motion_count : ndarray of int
-        Number of motion feedback frames decoded per wheel.
+    motion_count : ndarray of float
+        Number of motion feedback frames decoded per wheel (whole numbers in float64, exact to 2⁵³: the hot path
+        reads and increments it without making int objects).
     axis_state, axis_error : ndarray of int
         Last status (ODrive heartbeat) reported; ``STATE_UNKNOWN`` / 0 where none.
     status_stamp : ndarray of float
@@ -128,7 +129,7 @@ class WheelFeedback:
         self.stamp = np.full(n, np.nan)
         self.rx_time = np.full(n, np.nan)
         self.fresh = np.zeros(n, dtype=bool)
-        self.motion_count = np.zeros(n, dtype=np.int64)
+        self.motion_count = np.zeros(n)
         self.axis_state = np.full(n, STATE_UNKNOWN, dtype=np.int64)
         self.axis_error = np.zeros(n, dtype=np.int64)
         self.status_stamp = np.full(n, np.nan)

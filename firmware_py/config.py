@@ -298,6 +298,12 @@ class HILConfig:
     pos_noise_counts: float = param(0.0, "encoder angle noise std (before quantisation)", "counts", ge=0)
     vel_noise: float = param(0.0, "speed measurement noise std", "rev/s", ge=0)
     seed: int = param(1, "random seed of noise and faults", "", ge=0)
+    virtual_bus: str = param(
+        "inproc",
+        "--bus virtual transport: inproc (hil/inproc_bus.py: preallocated frames, no copy per receiver, the CAN "
+        "log recorded in a ring) or python-can (its virtual bus: a deep copy per frame and receiver, a log bus)",
+        choices=("inproc", "python-can"),
+    )
 
 
 @dataclass(frozen=True)

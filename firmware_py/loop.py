@@ -112,9 +112,14 @@ class ControlLoop:
 
         The run ends with a safe stop in every case (``completed`` at the end of the horizon): zero torque
         for ``safety.stop_cycles`` cycles, sent before this returns.
+
+        A cycle allocates nothing (``tests/test_alloc.py`` counts it): the values handed between the pieces
+        are Python floats in preallocated lists (numpy element reads would make numpy scalars), the counters
+        are floats, the telemetry row is copied through memoryviews. What the bus allocates is the bus's.
         """
         Ts = self.Ts
         n = round(duration / Ts)
+        nf = float(n)
         stats = LoopStats(n + self.safety.cfg.stop_cycles + 16)
         lockstep = self.clock_mode == "lockstep"
         in_process = self.after_send is not None
@@ -125,31 +130,51 @@ class ControlLoop:
         row = self._row
         push = self.telemetry.push_row
         perf, mono = time.perf_counter, time.monotonic
-        o_sig, o_true, o_ph = _C["sig0"], _C["x"], _C["us_collect"]
-        tau_cmd, tau_prev, last_fb_t, fb_age = self.tau_cmd, self.tau_prev, self.last_fb_t, self.fb_age
-        angle_now = self.angle_now
+        o_ph = _C["us_collect"]
         wall = time.time  # the clock of bus timestamps (python-can: kernel or send time, time.time() base)
+        # the values passed between the pieces, as floats in lists (see the docstring)
+        x1, x2 = getattr(est, "x1_l", est.x1), getattr(est, "x2_l", est.x2)
+        angle, speed, angle_now = [0.0] * 3, [0.0] * 3, [0.0] * 3
+        tau, tau_cmd, tau_prev = [0.0] * 3, [0.0] * 3, [0.0] * 3
+        last_fb_t, fb_age, axis_error = [0.0] * 3, [0.0] * 3, [0] * 3
+        fb_angle, fb_speed, fb_stamp, fb_error, fresh = fb.angle, fb.speed, fb.stamp, fb.axis_error, fb.fresh
+        # telemetry views, made once (slicing per cycle would make a view object each time)
+        sig_view = row[_C["sig0"] : _C["sig0"] + N_SIGNALS]
+        true_view = row[_C["x"] : _C["x"] + 6]
+        signals = ctrl.signals
+        # the controller's integrators advance by the elapsed period, at most the longest gap the supervisor
+        # lets the loop continue after (safety.max_loop_gap_s) plus the period itself
+        dt_max = self.safety.cfg.max_loop_gap_s + Ts
+        t_run0 = perf()
+        if deadline is not None:
+            group.send_torques(tau_cmd)  # zero torque: the drives' CAN watchdog is fed before the start-up work
         gc_was = gc.isenabled()
         if self.cfg.loop.gc_freeze:
             gc.collect()
             gc.freeze()
             gc.disable()
+        t_gc = perf() - t_run0
         est.reset(self.cfg.initial.x1, self.cfg.initial.x2)
         # the start-up saw every wheel's feedback: ages count from the start of the run
-        last_fb_t.fill(0.0)
         t_est0 = wall()
-        k = 0
+        kf = 0.0  # cycle index k as a float (an int above 256 would be a new object per cycle)
+        k_prev = -1.0
         stopped_early = False
         try:
             if deadline is not None:
-                # the garbage-collector work above can take tens of ms: feed the drives' CAN watchdog now,
-                # the first cycle is one period away
+                # the garbage-collector work above can take tens of ms: read the frames queued meanwhile (the
+                # latest values win: cycle 0 must not start on a backlog of stale ones), feed the drives' CAN
+                # watchdog now, the first cycle is one period away
+                for _ in range(100_000):
+                    if group.poll(0.0) is None:
+                        break
                 group.send_torques(tau_cmd)
                 deadline.start()
+            t_first = perf()
             while True:
                 if deadline is not None:
                     late = deadline.wait()  # absolute deadline start + k·Ts (records the last cycle's timing)
-                    k = deadline.k
+                    kf = deadline.kf
                     t_wake = perf()
                     group.collect(mono())  # drain what has arrived; never wait in realtime
                 else:
@@ -157,62 +182,81 @@ class ControlLoop:
                     t_wake = perf()
                     group.collect(mono() + wait_s)
                 t_collected = perf()
-                t = k * Ts
-                if k >= n and safety.running:
+                t = kf * Ts
+                periods = kf - k_prev  # 1 on time; 1 + the periods skipped after a miss
+                k_prev = kf
+                gap = (periods - 1.0) * Ts  # how long the loop itself was away beyond one period
+                dt = periods * Ts if periods * Ts < dt_max else dt_max
+                if kf >= nf and safety.running:
                     safety.finish(t)  # end of the horizon: orderly stop
-                fresh = fb.fresh
-                for i in range(3):
+                n_fresh = 0
+                i = 0
+                while i < 3:  # (while loops: a for-range makes two objects per loop)
                     if fresh[i]:
                         last_fb_t[i] = t
+                        n_fresh += 1
                     fb_age[i] = t - last_fb_t[i]
+                    axis_error[i] = fb_error.item(i)
+                    i += 1
                 if not safety.running:
                     # safe stop: zero torque to every axis for stop_cycles cycles, then the loop ends
                     if not safety.stopping_cycle():
                         break
-                    tau_cmd.fill(0.0)
+                    tau_cmd[0] = tau_cmd[1] = tau_cmd[2] = 0.0
                     if lockstep:
                         group.tx_timestamp = t
                     group.send_torques(tau_cmd)
                     if self.after_send is not None:
                         self.after_send()
                     if deadline is None:
-                        k += 1
+                        kf += 1.0
                     continue
                 if lockstep:
                     group.tx_timestamp = t
-                    est.update(t, fb.angle, fb.speed, tau_prev, fresh)
+                    i = 0
+                    while i < 3:
+                        angle[i] = fb_angle.item(i)
+                        speed[i] = fb_speed.item(i)
+                        i += 1
+                    est.update(t, angle, speed, tau_prev, fresh)
                 else:
                     # Realtime: each frame was sampled when the driver sent it, not at this cycle's wake-up.
                     # Carry every fresh angle forward by its own age (φ + ω·age) and estimate at the wall
                     # time of this cycle: a 1 ms phase slip at 2 rad/s is 2e-3 rad, ~10σ of the encoder.
                     t_now = wall()
-                    for i in range(3):
-                        age = t_now - fb.stamp[i]
-                        angle_now[i] = fb.angle[i] + fb.speed[i] * age if 0.0 <= age < 0.05 else fb.angle[i]
-                    est.update(t_now - t_est0, angle_now, fb.speed, tau_prev, fresh)
+                    i = 0
+                    while i < 3:
+                        a = fb_angle.item(i)
+                        w = fb_speed.item(i)
+                        age = t_now - fb_stamp.item(i)
+                        angle_now[i] = a + w * age if 0.0 <= age < 0.05 else a
+                        speed[i] = w
+                        i += 1
+                    est.update(t_now - t_est0, angle_now, speed, tau_prev, fresh)
                 t_estimated = perf()
-                tau = ctrl.step(t, est.x1, est.x2)
+                tau_arr = ctrl.step(t, x1, x2, dt)
+                tau[0], tau[1], tau[2] = tau_arr.item(0), tau_arr.item(1), tau_arr.item(2)
                 t_controlled = perf()
-                if safety.check(t, fb_age, fb.axis_error, ctrl.breach, ctrl.breach_reason, est.x1, est.x2):
+                if safety.check(t, fb_age, axis_error, ctrl.breach, ctrl.breach_reason, x1, x2, gap):
                     safety.clamp(tau, tau_cmd)  # second line of defence, whatever the controller said
                 else:
                     stopped_early = True
-                    tau_cmd.fill(0.0)
+                    tau_cmd[0] = tau_cmd[1] = tau_cmd[2] = 0.0
                 group.send_torques(tau_cmd)
-                tau_prev[:] = tau_cmd
+                tau_prev[0], tau_prev[1], tau_prev[2] = tau_cmd[0], tau_cmd[1], tau_cmd[2]
                 t_done = perf()
                 if self.true_state is not None:
-                    row[o_true : o_true + 6] = self.true_state()  # the plant at t, before it advances
+                    np.copyto(true_view, self.true_state())  # the plant at t, before it advances
                 else:
-                    row[o_true : o_true + 6] = math.nan
+                    true_view.fill(math.nan)
                 if self.after_send is not None:
                     self.after_send()
                 row[0] = t
-                row[1:4] = est.x1
-                row[4:7] = est.x2
-                row[7:10] = tau_cmd
-                row[10] = fresh.sum()
-                row[o_sig : o_sig + N_SIGNALS] = ctrl.signals
+                row[1], row[2], row[3] = x1[0], x1[1], x1[2]
+                row[4], row[5], row[6] = x2[0], x2[1], x2[2]
+                row[7], row[8], row[9] = tau_cmd[0], tau_cmd[1], tau_cmd[2]
+                row[10] = n_fresh
+                np.copyto(sig_view, signals)
                 row[o_ph] = 1e6 * (t_collected - t_wake)
                 row[o_ph + 1] = 1e6 * (t_estimated - t_collected)
                 row[o_ph + 2] = 1e6 * (t_controlled - t_estimated)
@@ -220,11 +264,17 @@ class ControlLoop:
                 push(row)
                 if deadline is None:
                     stats.record(t_done - t_wake, late)
-                    k += 1
+                    kf += 1.0
         finally:
             if self.cfg.loop.gc_freeze:
                 gc.unfreeze()
                 if gc_was:
                     gc.enable()
         timing = stats.summary(None)  # lockstep has no deadlines; realtime misses come from DeadlineClock
-        return LoopResult(self.telemetry.snapshot(), TELEMETRY_COLUMNS, k, timing, stopped_early)
+        timing["skipped_periods"] = deadline.skipped if deadline is not None else 0
+        # the start-up of the run itself: garbage collection and freeze, then up to the first cycle
+        timing["startup_ms"] = {"gc": 1e3 * t_gc, "total": 1e3 * (t_first - t_run0)}
+        for j in range(3):
+            self.tau_cmd[j], self.tau_prev[j], self.last_fb_t[j], self.fb_age[j] = (
+                tau_cmd[j], tau_prev[j], last_fb_t[j], fb_age[j])
+        return LoopResult(self.telemetry.snapshot(), TELEMETRY_COLUMNS, int(kf), timing, stopped_early)

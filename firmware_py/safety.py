@@ -78,6 +78,15 @@ class SafetyConfig:
         le=600.0,
     )
     check_heartbeat: bool = param(True, "safe stop when a drive reports an error in its heartbeat (axis_error ≠ 0)")
+    max_loop_gap_s: float = param(
+        0.1,
+        "safe stop when the loop itself was away longer than this in one go (a skipped stretch of periods: the "
+        "robot ran on its last command meanwhile); shorter gaps of the loop's own are not counted against the "
+        "drives' feedback age",
+        "s",
+        gt=0,
+        le=10.0,
+    )
 
 
 def safety_problems(cfg: SafetyConfig, Ts: float, path: str = "safety") -> list[str]:
@@ -87,6 +96,10 @@ def safety_problems(cfg: SafetyConfig, Ts: float, path: str = "safety") -> list[
         problems.append(
             f"{path}.feedback_timeout_s: {cfg.feedback_timeout_s:g} s must be at least 2 control periods "
             f"(sim.Ts = {Ts:g} s): feedback arrives once per period"
+        )
+    if cfg.max_loop_gap_s < Ts:
+        problems.append(
+            f"{path}.max_loop_gap_s: {cfg.max_loop_gap_s:g} s must be at least one control period (sim.Ts = {Ts:g} s)"
         )
     if cfg.stop_cycles * Ts > 0.5:
         problems.append(
@@ -108,7 +121,9 @@ FAULT = "fault"
 
 #: stop_reason codes, each with what it means
 STOP_REASONS: dict[str, str] = {
-    "stale_feedback": "a wheel's motion feedback is older than safety.feedback_timeout_s (or never came)",
+    "stale_feedback": "a wheel's motion feedback is older than safety.feedback_timeout_s (or never came), not counting "
+    "the loop's own gaps",
+    "loop_stall": "the loop itself was away longer than safety.max_loop_gap_s (it skipped that many periods)",
     "driver_error": "a drive reported an error in its heartbeat",
     "barrier": "the controller reached a barrier |z| ≥ kb",
     "non_finite": "a non-finite value in the measured state, the controller or the torque",
@@ -125,6 +140,7 @@ ORDERLY_REASONS = ("signal", "completed")
 # trip codes (ints on the hot path; the text is made by stop_detail)
 _T_NONE, _T_STALE, _T_DRIVER, _T_BREACH, _T_NONFINITE_X1, _T_NONFINITE_X2 = 0, 1, 2, 3, 4, 5
 _T_NONFINITE_TAU, _T_X1, _T_X2, _T_REQUEST, _T_NOT_STARTED, _T_STARTUP, _T_FINISH = 6, 7, 8, 9, 10, 11, 12
+_T_LOOP_GAP = 13
 
 _AXES = ("x", "y", "θ")
 _INF = math.inf
@@ -191,6 +207,9 @@ class SafetySupervisor:
         self._lookahead = float(cfg.lookahead_s)
         self._check_hb = bool(cfg.check_heartbeat)
         self._stop_cycles = int(cfg.stop_cycles)
+        self._max_gap = float(cfg.max_loop_gap_s)
+        self._credit = [0.0] * self.n  # per wheel: the loop's own gaps since that wheel's last feedback [s]
+        self._age_prev = [_INF] * self.n
         self._x2_prev = [0.0, 0.0, 0.0]
         self._x2_acc = [0.0, 0.0, 0.0]  # low-passed ẋ2 estimate
         self._t_prev = math.nan
@@ -204,7 +223,8 @@ class SafetySupervisor:
         self.stop_reason: str | None = None
         self.stop_time_s = math.nan
         self.event_time_s = math.nan
-        self.clamped = 0
+        self._clamped = 0.0  # a float: an int counter would allocate a new object per change above 256
+        self.max_loop_gap_s = 0.0
         self.startup_problems: list[str] = []
         self._cycles_sent = 0
         self._request: tuple[str, str] | None = None
@@ -219,6 +239,15 @@ class SafetySupervisor:
         for i in range(3):
             self._x2_prev[i] = 0.0
             self._x2_acc[i] = 0.0
+        self._t_check = math.nan
+        for i in range(self.n):
+            self._credit[i] = 0.0
+            self._age_prev[i] = _INF
+
+    @property
+    def clamped(self) -> int:
+        """Torque values the clamp had to change (outside the limits or not finite)."""
+        return int(self._clamped)
 
     def startup_check(
         self, nodes_seen: Sequence[bool], axis_ok: Sequence[bool], config_problems: Sequence[str] = ()
@@ -281,6 +310,7 @@ class SafetySupervisor:
         breach_reason: str,
         x1: Sequence[float],
         x2: Sequence[float],
+        loop_gap_s: float = 0.0,
     ) -> bool:
         """One cycle's verdict: True = keep running; False = stop (the first trigger starts ``stopping``).
 
@@ -296,40 +326,73 @@ class SafetySupervisor:
             The controller's ``breach`` flag and ``breach_reason`` (barrier reached, or non-finite value).
         x1, x2 : sequences of 3 floats
             Measured (estimated) pose and velocity used by the controller this cycle.
+        loop_gap_s : float
+            How long the loop itself was away before this cycle beyond one period [s] (skipped periods × Ts;
+            0 in lockstep and in a cycle on time).
 
-        Order of the checks (the first that fires is reported): stale feedback, driver error, controller
-        breach, non-finite state or torque, state constraints, requested stop.
+        Feedback age is judged against the loop's own presence: the drives cannot answer a loop that was not
+        there, and a stall of the whole machine stops the drives' emulation too. So the loop's gaps since a
+        wheel's last feedback are credited (not counted) in its age: a drive is stale when it stayed silent for
+        ``feedback_timeout_s`` of the loop's own running time. The gaps themselves are bounded: one longer than
+        ``max_loop_gap_s`` stops the loop (``loop_stall``), and the drives' own watchdogs act on the commands
+        they did not get meanwhile.
+
+        Order of the checks (the first that fires is reported): the loop's own gap, stale feedback, driver
+        error, controller breach, non-finite state or torque, state constraints, requested stop. Allocates
+        nothing with lists (or arrays read element-free, e.g. ``array.array``) as inputs.
         """
         if self.state != RUNNING:
             if self.state == STARTING:
                 self._begin_stop(_T_NOT_STARTED, "not_started", t, t)
             return False
+        if loop_gap_s > self.max_loop_gap_s:
+            self.max_loop_gap_s = loop_gap_s
+            if loop_gap_s > self._max_gap:
+                self._trip_value = loop_gap_s
+                return self._begin_stop(_T_LOOP_GAP, "loop_stall", t, t)
         timeout = self._timeout
-        for i in range(self.n):
+        credit, prev = self._credit, self._age_prev
+        since = t - self._t_check - 1e-9  # time since the last check (NaN on the first)
+        self._t_check = t
+        n = self.n
+        i = 0
+        while i < n:  # (while loops: no iterator objects on the hot path)
             age = feedback_age_s[i]
-            if not age <= timeout:  # also NaN: never received
-                event = t - age + timeout if math.isfinite(age) else t
+            if age >= prev[i] + since:  # no feedback since the last check: this gap is the loop's, credit it
+                credit[i] += loop_gap_s
+            else:  # feedback since (or the first check): the age counts from that frame
+                credit[i] = 0.0
+            prev[i] = age
+            present = age - credit[i]  # the age the drive is answerable for
+            if not present <= timeout:  # also NaN: never received
+                event = t - present + timeout if math.isfinite(age) else t
                 self._trip_index = i
                 self._trip_value = age
+                self._trip_limit = credit[i]
                 return self._begin_stop(_T_STALE, "stale_feedback", t, event)
+            i += 1
         if self._check_hb:
-            for i in range(self.n):
+            i = 0
+            while i < n:
                 code = driver_error[i]
                 if code != 0:
                     self._trip_index = i
                     self._trip_int = int(code)
                     return self._begin_stop(_T_DRIVER, "driver_error", t, t)
+                i += 1
         if controller_breach:
             self._trip_text = breach_reason
             return self._begin_stop(_T_BREACH, "barrier" if breach_reason.startswith("barrier") else "non_finite", t, t)
         isfinite = math.isfinite
-        for i in range(3):
+        i = 0
+        while i < 3:
             if not isfinite(x1[i]):
                 self._trip_index = i
                 return self._begin_stop(_T_NONFINITE_X1, "non_finite", t, t)
             if not isfinite(x2[i]):
                 self._trip_index = i
                 return self._begin_stop(_T_NONFINITE_X2, "non_finite", t, t)
+            i += 1
         if self._bad_tau:
             return self._begin_stop(_T_NONFINITE_TAU, "non_finite", t, t)
         # constraints: |x| and the prediction |x + ẋ·L| against margin · kc
@@ -343,7 +406,8 @@ class SafetySupervisor:
         else:
             inv_dt = beta = 0.0
         lim1, lim2, prev, acc = self._lim1, self._lim2, self._x2_prev, self._x2_acc
-        for i in range(3):
+        i = 0
+        while i < 3:
             p, v = x1[i], x2[i]
             q = p + v * L  # ẋ1 = x2
             a = abs(p) if abs(p) >= abs(q) else abs(q)
@@ -360,8 +424,8 @@ class SafetySupervisor:
                 self._trip_value = b
                 self._trip_limit = lim2[i]
                 return self._begin_stop(_T_X2, "state_limit", t, t)
-        for i in range(3):
-            prev[i] = x2[i]
+            i += 1
+        prev[0], prev[1], prev[2] = x2[0], x2[1], x2[2]
         self._t_prev = t
         req = self._request
         if req is not None:
@@ -377,28 +441,32 @@ class SafetySupervisor:
         stopped, fault, starting) every output is 0.
         """
         lo, hi = self.tau_lo, self.tau_hi
+        n = self.n
+        i = 0
         if self.state != RUNNING:
-            for i in range(self.n):
+            while i < n:
                 tau_out[i] = 0.0
+                i += 1
             return tau_out
-        for i in range(self.n):
+        while i < n:
             v = tau_in[i]
             if v > hi[i]:  # +Inf too
                 tau_out[i] = hi[i]
-                self.clamped += 1
+                self._clamped += 1.0
                 if v == _INF:
                     self._bad_tau = True
             elif v < lo[i]:  # −Inf too
                 tau_out[i] = lo[i]
-                self.clamped += 1
+                self._clamped += 1.0
                 if v == -_INF:
                     self._bad_tau = True
             elif v == v:
                 tau_out[i] = v
             else:  # NaN
                 tau_out[i] = 0.0
-                self.clamped += 1
+                self._clamped += 1.0
                 self._bad_tau = True
+            i += 1
         return tau_out
 
     # ---- stopping --------------------------------------------------------------------------------
@@ -458,13 +526,19 @@ class SafetySupervisor:
         if k == _T_NONE:
             return ""
         if k == _T_STALE:
-            age = self._trip_value
+            age, own = self._trip_value, self._trip_limit
             if math.isfinite(age):
+                ours = f"; {own * 1e3:.1f} ms of it the loop's own gaps, not counted" if own > 0.0 else ""
                 return (
                     f"{self._wheel_name(i)}: no motion feedback for {age * 1e3:.1f} ms "
-                    f"(timeout {self._timeout * 1e3:g} ms)"
+                    f"(timeout {self._timeout * 1e3:g} ms{ours})"
                 )
             return f"{self._wheel_name(i)}: no motion feedback received"
+        if k == _T_LOOP_GAP:
+            return (
+                f"the loop was away {self._trip_value * 1e3:.1f} ms in one go (longer than safety.max_loop_gap_s = "
+                f"{self._max_gap * 1e3:g} ms): the machine or the process stalled"
+            )
         if k == _T_DRIVER:
             return f"{self._wheel_name(i)}: the drive reports error 0x{self._trip_int:x}"
         if k == _T_BREACH:
@@ -509,6 +583,7 @@ class SafetySupervisor:
             "stop_detail": self.stop_detail,
             "event_time_s": num(self.event_time_s, 6),
             "clamped": self.clamped,
+            "max_loop_gap_ms": round(self.max_loop_gap_s * 1e3, 3),
         }
 
     # ---- internals -------------------------------------------------------------------------------

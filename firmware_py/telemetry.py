@@ -2,9 +2,10 @@
 rules: "telemetry goes to a preallocated ring buffer and is written out of the loop").
 
 The loop writes one row per step with :meth:`TelemetryRing.push` (values as arguments, or one array),
-:meth:`TelemetryRing.push_row` (a preallocated row array) or :meth:`TelemetryRing.row` (fill the returned
-view in place). None of them allocates memory that outlives the call. When the ring is full the oldest row is
-overwritten; :attr:`TelemetryRing.count` keeps the number of rows ever written and
+:meth:`TelemetryRing.push_row` (a preallocated row array; allocates nothing at all: the row is copied through
+memoryviews, the ring indexed by block and row within it, no int objects made) or :meth:`TelemetryRing.row`
+(fill the returned view in place). None of them allocates memory that outlives the call. When the ring is
+full the oldest row is overwritten; :attr:`TelemetryRing.count` keeps the number of rows ever written and
 :attr:`TelemetryRing.overwritten` how many were lost. :meth:`TelemetryRing.snapshot` (allocates; call it out
 of the loop) returns the retained rows oldest first.
 
@@ -17,6 +18,9 @@ from collections.abc import Sequence
 from pathlib import Path
 
 import numpy as np
+
+#: rows per block of the ring (a row's index within a block is one of CPython's cached small ints)
+_BLOCK = 256
 
 
 class TelemetryRing:
@@ -48,10 +52,33 @@ class TelemetryRing:
             raise ValueError(f"rows must be ≥ 1, got {rows}")
         self.columns = cols
         self.data = np.zeros((int(rows), len(cols)))
-        self.count = 0
+        self._count = 0.0  # a float: an int above 256 would be a new object on every row
         self._index = {name: j for j, name in enumerate(cols)}
         self._ncols = len(cols)
-        self._next = 0
+        # push_row without allocation: rows in blocks of 256, each block one flat memoryview; a row's offsets
+        # within its block and the block order are tables of ints made once (an index above 256 computed per
+        # row would be a new int object each time)
+        nc, n = self._ncols, int(rows)
+        nb = -(-n // _BLOCK)
+        self._blocks = [memoryview(self.data[b * _BLOCK : (b + 1) * _BLOCK].reshape(-1)) for b in range(nb)]
+        self._block_len = [min(_BLOCK, n - b * _BLOCK) for b in range(nb)]
+        self._block_next = [*range(1, nb), 0]
+        self._starts = [j * nc for j in range(_BLOCK)]
+        self._ends = [(j + 1) * nc for j in range(_BLOCK)]
+        self._b = 0
+        self._s = 0
+        self._src: np.ndarray | None = None
+        self._src_view: memoryview | None = None
+
+    @property
+    def _next(self) -> int:
+        """Index of the next row to be written."""
+        return self._b * _BLOCK + self._s
+
+    @property
+    def count(self) -> int:
+        """Rows written since construction or :meth:`clear`, including the overwritten ones."""
+        return int(self._count)
 
     # ---- hot path -------------------------------------------------------------------------------
 
@@ -67,10 +94,23 @@ class TelemetryRing:
         self._advance()
 
     def push_row(self, values: np.ndarray) -> None:
-        """Write one row from a preallocated array of ``len(columns)`` floats (copied)."""
-        if len(values) != self._ncols:  # numpy would broadcast a 1-element array over the row
-            raise ValueError(f"a row has {self._ncols} values ({', '.join(self.columns)}), got {len(values)}")
-        self.data[self._next] = values
+        """Write one row from a preallocated array of ``len(columns)`` floats (copied).
+
+        Pass the same array every time to allocate nothing (its memoryview is made once); a C-contiguous
+        float64 array is copied byte for byte, anything else through numpy.
+        """
+        if values is not self._src:
+            if len(values) != self._ncols:  # numpy would broadcast a 1-element array over the row
+                raise ValueError(f"a row has {self._ncols} values ({', '.join(self.columns)}), got {len(values)}")
+            self._src = values
+            ok = isinstance(values, np.ndarray) and values.dtype == np.float64 and values.flags.c_contiguous
+            self._src_view = memoryview(values) if ok else None
+        view = self._src_view
+        if view is not None:
+            j = self._s
+            self._blocks[self._b][self._starts[j] : self._ends[j]] = view
+        else:
+            self.data[self._next] = values
         self._advance()
 
     def row(self) -> np.ndarray:
@@ -83,10 +123,13 @@ class TelemetryRing:
         return view
 
     def _advance(self) -> None:
-        self.count += 1
-        self._next += 1
-        if self._next == self.data.shape[0]:
-            self._next = 0
+        self._count += 1.0
+        j = self._s + 1
+        b = self._b
+        if j == self._block_len[b]:
+            j = 0
+            self._b = self._block_next[b]
+        self._s = j
 
     # ---- out of the loop ------------------------------------------------------------------------
 
@@ -133,5 +176,5 @@ class TelemetryRing:
 
     def clear(self) -> None:
         """Forget all rows (the storage is kept)."""
-        self.count = 0
-        self._next = 0
+        self._count = 0.0
+        self._b = self._s = 0

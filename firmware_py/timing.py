@@ -26,7 +26,6 @@ import ctypes
 import ctypes.util
 import errno
 import gc
-import math
 import os
 import time
 from collections.abc import Callable
@@ -61,22 +60,44 @@ class LoopStats:
         Cycles recorded.
     deadline_misses : int
         Cycles flagged as missed (work ended after the deadline), over the whole run.
+
+    :meth:`record` allocates nothing: the ring is indexed by (block, cycle within the block), block numbers from
+    a table made once and the cycle within a block one of CPython's cached small ints, and the counters are
+    floats (an int above 256 is a new object each time it changes).
     """
 
     def __init__(self, capacity: int, clock: Callable[[], float] = time.perf_counter) -> None:
         if capacity < 1:
             raise ValueError(f"capacity must be ≥ 1, got {capacity}")
         n = int(capacity)
-        self.step_s = np.zeros(n)
-        self.lateness_s = np.zeros(n)
-        self.t_wake = np.zeros(n)
-        self.missed = np.zeros(n, dtype=bool)
+        # stored in blocks of 256 cycles (row, column): record() indexes with a block number from a table
+        # made once and a column that is a cached small int, so no int object is made per cycle
+        nb = -(-n // 256)
+        self._step = np.zeros((nb, 256))
+        self._late = np.zeros((nb, 256))
+        self._wake = np.zeros((nb, 256))
+        self._missed = np.zeros((nb, 256), dtype=bool)
+        self.step_s = self._step.reshape(-1)[:n]
+        self.lateness_s = self._late.reshape(-1)[:n]
+        self.t_wake = self._wake.reshape(-1)[:n]
+        self.missed = self._missed.reshape(-1)[:n]
+        self._block_len = [min(256, n - b * 256) for b in range(nb)]
+        self._block_next = [*range(1, nb), 0]
         self.clock = clock
-        self.cycles = 0
-        self.deadline_misses = 0
+        self._cycles = 0.0
+        self._misses = 0.0
         self._first_wake = 0.0
         self._last_wake = 0.0
-        self._i = 0
+        self._b = 0
+        self._j = 0
+
+    @property
+    def cycles(self) -> int:
+        return int(self._cycles)
+
+    @property
+    def deadline_misses(self) -> int:
+        return int(self._misses)
 
     def record(self, step_s: float, lateness_s: float, missed: bool = False, t_wake: float | None = None) -> None:
         """Record one cycle.
@@ -94,19 +115,22 @@ class LoopStats:
         """
         if t_wake is None:
             t_wake = self.clock()
-        i = self._i
-        self.step_s[i] = step_s
-        self.lateness_s[i] = lateness_s
-        self.t_wake[i] = t_wake
-        self.missed[i] = missed
-        if self.cycles == 0:
+        b, j = self._b, self._j
+        self._step[b, j] = step_s
+        self._late[b, j] = lateness_s
+        self._wake[b, j] = t_wake
+        self._missed[b, j] = missed
+        if self._cycles == 0.0:
             self._first_wake = t_wake
         self._last_wake = t_wake
-        self.cycles += 1
+        self._cycles += 1.0
         if missed:
-            self.deadline_misses += 1
-        i += 1
-        self._i = 0 if i == self.step_s.shape[0] else i
+            self._misses += 1.0
+        j += 1
+        if j == self._block_len[b]:
+            j = 0
+            self._b = self._block_next[b]
+        self._j = j
 
     def summary(self, period_s: float | None = None) -> dict[str, float | int | dict[str, float]]:
         """The ``loop`` object of metrics.json (SYSTEM.md); allocates, call it out of the loop.
@@ -205,12 +229,10 @@ class DeadlineClock:
         self.stats = stats
         #: Time of D_0 [s].
         self.start_time = 0.0
-        #: Grid index k of the current cycle.
-        self.k = 0
-        #: Cycles whose work ended after their deadline.
-        self.misses = 0
-        #: Grid periods skipped after misses (no cycle started in them).
-        self.skipped = 0
+        #: Grid index k of the current cycle, as a float (exact to 2⁵³; an int would be a new object per cycle).
+        self.kf = 0.0
+        self._misses = 0.0
+        self._skipped = 0.0
         #: Wake time of the current cycle [s] and its lateness after D_k [s].
         self.wake_time = 0.0
         self.lateness = 0.0
@@ -220,13 +242,28 @@ class DeadlineClock:
         """Start the grid at ``t0`` (default: now); cycle 0 begins immediately. Returns D_0."""
         now = self.clock()
         self.start_time = now if t0 is None else float(t0)
-        self.k = 0
-        self.misses = 0
-        self.skipped = 0
+        self.kf = 0.0
+        self._misses = 0.0
+        self._skipped = 0.0
         self.wake_time = now
         self.lateness = now - self.start_time
         self._started = True
         return self.start_time
+
+    @property
+    def k(self) -> int:
+        """Grid index k of the current cycle."""
+        return int(self.kf)
+
+    @property
+    def misses(self) -> int:
+        """Cycles whose work ended after their deadline."""
+        return int(self._misses)
+
+    @property
+    def skipped(self) -> int:
+        """Grid periods skipped after misses (no cycle started in them)."""
+        return int(self._skipped)
 
     def deadline(self, k: int) -> float:
         """D_k = start + k·Ts [s]."""
@@ -235,7 +272,7 @@ class DeadlineClock:
     @property
     def next_deadline(self) -> float:
         """D_{k+1}: the deadline of the current cycle, when the next one begins."""
-        return self.start_time + (self.k + 1) * self.period_s
+        return self.start_time + (self.kf + 1.0) * self.period_s
 
     def wait(self) -> float:
         """End the current cycle: count a miss if its work overran, sleep until the next deadline.
@@ -252,17 +289,18 @@ class DeadlineClock:
         clock = self.clock
         now = clock()
         Ts, t0 = self.period_s, self.start_time
-        k_next = self.k + 1
+        k_next = self.kf + 1.0
         deadline = t0 + k_next * Ts
         missed = now > deadline
         if missed:
-            self.misses += 1
-            j = math.floor((now - t0) / Ts) + 1
-            while t0 + (j - 1) * Ts > now:  # guard the floor against rounding, both ways
-                j -= 1
+            self._misses += 1.0
+            x = (now - t0) / Ts
+            j = x - x % 1.0 + 1.0  # ⌊x⌋ + 1 on floats
+            while t0 + (j - 1.0) * Ts > now:  # guard the floor against rounding, both ways
+                j -= 1.0
             while t0 + j * Ts <= now:
-                j += 1
-            self.skipped += j - k_next
+                j += 1.0
+            self._skipped += j - k_next
             k_next = j
             deadline = t0 + j * Ts
         if self.stats is not None:
@@ -273,7 +311,7 @@ class DeadlineClock:
         t = clock()
         while t < deadline:
             t = clock()
-        self.k = k_next
+        self.kf = k_next
         self.wake_time = t
         self.lateness = t - deadline
         return self.lateness

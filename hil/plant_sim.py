@@ -165,25 +165,31 @@ class PlantSimulator:
         em = self.emulator
         perf = time.perf_counter
         w0 = perf()
+        # the drivers' clock is time.time() (the clock of bus timestamps): a frame is stamped with the moment
+        # its values were sampled (this wake-up), as a drive samples and sends at once, not with whenever this
+        # thread got to send it (a bus that preserves timestamps carries the stamp to the controller)
+        epoch = time.time() - w0
         t_start: float | None = None
-        em.feedback_now(0.0)
+        em.feedback_now(w0 + epoch)
         while not stop.is_set():
             clock.wait()
-            wall = perf() - w0
+            p = perf()
+            wall = p - w0
+            now = p + epoch
             if duration is not None and wall > duration:
                 break
-            self._handle_queued(wall)
+            self._handle_queued(now)
             if self.started:
                 if t_start is None:
                     t_start = wall
                 # integrate to this very moment (whole periods, then the remainder), so that the frames sent
-                # now carry the state at their send time, which is their bus timestamp
+                # now carry the state at their timestamp
                 while self.t + self.Ts <= wall - t_start:
                     self.advance(self.Ts)
                 rest = wall - t_start - self.t
                 if rest > 1e-7:
                     self.advance(rest)
-            em.tick(wall)
+            em.tick(now)
 
     def _handle_queued(self, now: float) -> None:
         """Handle every frame already on the bus; the first torque command starts the experiment."""

@@ -14,6 +14,7 @@ A third bus on the same channel listens to everything for the CAN log (python-ca
 from __future__ import annotations
 
 import contextlib
+import functools
 import signal
 import subprocess
 import sys
@@ -40,6 +41,7 @@ from firmware_py.metrics import TRACE_COLUMNS, run_metrics, write_metrics, write
 from firmware_py.safety import SafetySupervisor, install_signal_handlers
 from firmware_py.timing import realtime_setup, realtime_teardown
 from hil.errors import HILSetupError
+from hil.inproc_bus import open_virtual, start_can_log
 from hil.plant_sim import PlantSimulator, wheel_configs
 from hil.sim import EXTRA_COLUMNS, true_drift
 
@@ -130,12 +132,14 @@ def run_hil(cfg: Config, o: HILOptions) -> tuple[dict[str, Any], int]:
         lockstep_in_process = in_process and cfg.loop.clock == "lockstep"
         if lockstep_in_process:
             bus_kw["preserve_timestamps"] = True  # frames carry the simulated time (the emulator stamps it)
-        robot_bus = stack.enter_context(open_bus(cfg.bus.interface, channel, **bus_kw))
-        log_bus = stack.enter_context(open_bus(cfg.bus.interface, channel, **bus_kw))
+        # in-process: hil/inproc_bus.py (no copy per receiver; the CAN log a ring on the channel, no third bus)
+        open_one = functools.partial(open_virtual, cfg.hil.virtual_bus, channel, **bus_kw) if in_process else \
+            functools.partial(open_bus, cfg.bus.interface, channel, **bus_kw)
+        robot_bus = stack.enter_context(open_one())
         log_path = out / f"can.{o.log_format}"
-        writer = _OneBusLog(can.Logger(str(log_path)))
-        notifier = can.Notifier(log_bus, [writer], timeout=0.05)
-        stack.callback(_stop_logging, notifier, writer)
+        stop_log = start_can_log(_OneBusLog(can.Logger(str(log_path))), channel,
+                                 in_process and cfg.hil.virtual_bus == "inproc", open_one)
+        stack.callback(stop_log)
 
         plant: PlantSimulator | None = None
         plant_thread: threading.Thread | None = None
@@ -145,7 +149,9 @@ def run_hil(cfg: Config, o: HILOptions) -> tuple[dict[str, Any], int]:
         if o.robot:
             pass
         elif in_process:
-            plant_bus = stack.enter_context(open_bus("virtual", channel, **bus_kw))
+            # the plant's frames keep the emulator's stamp: lockstep the simulated time, realtime the moment the
+            # drives sampled (hil/plant_sim.py)
+            plant_bus = stack.enter_context(open_one(preserve_timestamps=True))
             plant = PlantSimulator(cfg, plant_bus, protocol_name, frame_hook=faults.hook if faults else None,
                                    lockstep=cfg.loop.clock == "lockstep")
             plant.record = True
@@ -223,7 +229,7 @@ def run_hil(cfg: Config, o: HILOptions) -> tuple[dict[str, Any], int]:
             if proc is not None:
                 _end_process(proc)
         time.sleep(0.1)  # let the listener take the last frames
-        _stop_logging(notifier, writer)
+        stop_log()
 
         true_hist = _true_history(plant, plant_log if proc is not None else None)
         metrics, table = _outputs(cfg, o, ctrl.name, res, true_hist, group, wall, safety)
@@ -306,14 +312,6 @@ def _start_hub(port: int) -> tuple[subprocess.Popen[bytes], int]:
         _end_process(proc)
         raise HILSetupError(f"the socketcand hub did not start (port {port} in use?): {line!r}")
     return proc, int(line.rsplit(":", 1)[1])
-
-
-def _stop_logging(notifier: can.Notifier, writer: can.Listener) -> None:
-    """Stop the CAN log once (idempotent: called on the normal path and again on every exit path)."""
-    if getattr(writer, "_omr_stopped", False):
-        return
-    notifier.stop()  # also stops (flushes, closes) the writer
-    writer._omr_stopped = True  # type: ignore[attr-defined]
 
 
 def _end_process(proc: subprocess.Popen[bytes]) -> None:
