@@ -95,8 +95,11 @@ class InProcessBus(can.BusABC):
         self._time = time.time
         super().__init__(channel=channel, **kwargs)
         self._closed = False
+        self._log_ring: _SenderLog | None = None
         with _lock:
             self._ch.buses = (*self._ch.buses, self)
+            if self._ch.log is not None:
+                self._log_ring = self._ch.log._ring()
 
     # ---- python-can interface ------------------------------------------------------------------------
 
@@ -113,9 +116,13 @@ class InProcessBus(can.BusABC):
             i += 1
             if b is not self or self._own:
                 b._deliver(msg, ts, self._name)
-        log = self._ch.log
-        if log is not None:
-            log.record(msg, ts)
+        ring = self._log_ring
+        if ring is not None:
+            log = self._ch.log
+            if log is not None:
+                ring.record(msg, ts, log.next_seq())
+                if ring.written - ring.read > ring.half:
+                    log.half_full()
 
     def _deliver(self, msg: can.Message, ts: float, channel: str) -> None:
         pool = self._pool
@@ -209,69 +216,42 @@ class InProcessBus(can.BusABC):
         return len(self._rx)
 
 
-class FrameLog:
-    """Every frame sent on one in-process channel, recorded in a preallocated ring, written out later.
+class _SenderLog:
+    """The frames one bus sent, in a preallocated ring (one producer: that bus's sending thread).
 
-    ``record`` (called by ``send``) copies the frame into the ring: a few array stores, nothing allocated.
-    Frames reach ``listener`` (a python-can log writer) from :meth:`flush`: at :meth:`close`, and from a
-    background thread whenever the ring is more than half full (a long run), so a run of up to
-    ``capacity / 2`` frames writes its log after the loop has ended and competes with nothing while it runs.
-    A frame that finds the ring full is counted in :attr:`dropped`, never blocks the sender.
-
-    Parameters
-    ----------
-    channel : str
-        The in-process channel whose frames are logged.
-    listener : can.Listener
-        Receives every frame (a new :class:`can.Message` each) in send order; stopped by :meth:`close`.
-    capacity : int
-        Ring size in frames (26 bytes each plus an index object).
+    Indexed by (block, frame within the block) and counted in floats, so :meth:`record` makes no object.
     """
 
-    def __init__(self, channel: str, listener: can.Listener, capacity: int = 1 << 19) -> None:
-        if capacity < 2:
-            raise ValueError(f"capacity must be ≥ 2, got {capacity}")
-        self.listener = listener
-        self.capacity = int(capacity)
-        n = self.capacity
-        self._ts = np.zeros(n)
-        self._id = np.zeros(n, dtype=np.int64)
-        self._flags = np.zeros(n, dtype=np.uint8)
-        self._dlc = np.zeros(n, dtype=np.uint8)
-        self._len = np.zeros(n, dtype=np.uint8)
-        self._data = np.zeros((n, 8), dtype=np.uint8)
-        self._flat = memoryview(self._data.reshape(-1))
-        self._start = [8 * i for i in range(n)]
-        self._end = [*self._start[1:], 8 * n]
-        self._half = n >> 1
-        self._free: deque[int] = deque(range(n))
-        self._ready: deque[int] = deque()
-        self._dropped = 0.0
-        self.written = 0
-        self._flush_lock = threading.Lock()
-        self._wake = threading.Event()
-        self._closed = False
-        self._ch = _channel(str(channel))
-        with _lock:
-            if self._ch.log is not None:
-                raise RuntimeError(f"channel {channel!r} already has a frame log")
-            self._ch.log = self
-        self._thread = threading.Thread(target=self._drain, name="can-log", daemon=True)
-        self._thread.start()
+    def __init__(self, capacity: int) -> None:
+        nb = max(1, -(-int(capacity) // 256))
+        self.capacity = nb * 256
+        self._ts = np.zeros((nb, 256))
+        self._seq = np.zeros((nb, 256))
+        self._id = np.zeros((nb, 256), dtype=np.int64)
+        self._flags = np.zeros((nb, 256), dtype=np.uint8)
+        self._dlc = np.zeros((nb, 256), dtype=np.uint8)
+        self._len = np.zeros((nb, 256), dtype=np.uint8)
+        self._data = np.zeros((nb, 256 * 8), dtype=np.uint8)
+        self._blocks = [memoryview(self._data[b]) for b in range(nb)]
+        self._starts = [8 * j for j in range(256)]
+        self._ends = [8 * (j + 1) for j in range(256)]
+        self._next = [*range(1, nb), 0]
+        self._b = 0
+        self._j = 0
+        self.written = 0.0  # frames recorded (floats: exact to 2⁵³, no int objects)
+        self.read = 0.0  # frames taken by the writer
+        self.dropped = 0.0
+        self._cap = float(self.capacity)
+        self.half = self._cap / 2.0
 
-    @property
-    def dropped(self) -> int:
-        """Frames not logged because the ring was full."""
-        return int(self._dropped)
-
-    def record(self, msg: can.Message, ts: float) -> None:
-        free = self._free
-        if not free:
-            self._dropped += 1.0
+    def record(self, msg: can.Message, ts: float, seq: float) -> None:
+        if self.written - self.read >= self._cap:
+            self.dropped += 1.0
             return
-        i = free.popleft()
-        self._ts[i] = ts
-        self._id[i] = msg.arbitration_id
+        b, j = self._b, self._j
+        self._ts[b, j] = ts
+        self._seq[b, j] = seq
+        self._id[b, j] = msg.arbitration_id
         f = 0
         if msg.is_extended_id:
             f |= _EXT
@@ -281,52 +261,113 @@ class FrameLog:
             f |= _ERR
         if msg.is_fd:
             f |= _FD
-        self._flags[i] = f
-        self._dlc[i] = msg.dlc
+        self._flags[b, j] = f
+        self._dlc[b, j] = msg.dlc
         data = msg.data
         n = len(data)
         if n == 8:
-            self._flat[self._start[i] : self._end[i]] = data
+            self._blocks[b][self._starts[j] : self._ends[j]] = data
         elif 0 < n < 8:
-            a = self._start[i]
-            self._flat[a : a + n] = data
-        self._len[i] = n if n <= 8 else 8
-        self._ready.append(i)
-        if len(self._ready) > self._half:
-            self._wake.set()
+            a = self._starts[j]
+            self._blocks[b][a : a + n] = data
+        self._len[b, j] = n if n < 8 else 8
+        j += 1
+        if j == 256:
+            j = 0
+            self._b = self._next[b]
+        self._j = j
+        self.written += 1.0  # last: a concurrent reader sees only complete frames
+
+    def take(self) -> list[tuple[float, float, int, int, int, bytes]]:
+        """The frames recorded since the last take (writer side; allocates)."""
+        end, start = int(self.written), int(self.read)
+        out = []
+        for k in range(start, end):
+            pos = k % self.capacity
+            b, j = divmod(pos, 256)
+            ln = int(self._len[b, j])
+            out.append((float(self._ts[b, j]), float(self._seq[b, j]), int(self._id[b, j]), int(self._flags[b, j]),
+                        int(self._dlc[b, j]), bytes(self._data[b, 8 * j : 8 * j + ln])))
+        self.read = float(end)
+        return out
+
+
+class FrameLog:
+    """Every frame sent on one in-process channel, recorded as it is sent, written out later.
+
+    Each bus on the channel records what it sends into a preallocated ring of its own (a few array stores,
+    nothing allocated, no lock: one sending thread per bus). Frames reach ``listener`` (a python-can log
+    writer) in send order from :meth:`flush`: at :meth:`close`, and — once a ring has been half full (a long
+    run) — from a background thread started then. So a run of up to ``capacity / 2`` frames per sender (≈ 90 s
+    of ODrive traffic at 1 kHz) has no logging thread at all and writes its log after the loop has ended.
+    A frame that finds its ring full is counted in :attr:`dropped`; the sender never blocks.
+
+    Parameters
+    ----------
+    channel : str
+        The in-process channel whose frames are logged.
+    listener : can.Listener
+        Receives every frame (a new :class:`can.Message` each) in send order; stopped by :meth:`close`.
+    capacity : int
+        Ring size per sending bus, in frames (≈ 40 bytes each).
+    """
+
+    def __init__(self, channel: str, listener: can.Listener, capacity: int = 1 << 19) -> None:
+        if capacity < 2:
+            raise ValueError(f"capacity must be ≥ 2, got {capacity}")
+        self.listener = listener
+        self.capacity = int(capacity)
+        self.written = 0
+        self._rings: list[_SenderLog] = []
+        self._seq = 0.0
+        self._flush_lock = threading.Lock()
+        self._closed = False
+        self._thread: threading.Thread | None = None
+        self._ch = _channel(str(channel))
+        with _lock:
+            if self._ch.log is not None:
+                raise RuntimeError(f"channel {channel!r} already has a frame log")
+            self._ch.log = self
+            for bus in self._ch.buses:
+                bus._log_ring = self._ring()
+
+    def _ring(self) -> _SenderLog:
+        r = _SenderLog(self.capacity)
+        self._rings.append(r)
+        return r
+
+    def next_seq(self) -> float:
+        self._seq += 1.0
+        return self._seq
+
+    @property
+    def dropped(self) -> int:
+        """Frames not logged because a ring was full."""
+        return int(sum(r.dropped for r in self._rings))
+
+    def half_full(self) -> None:
+        """A ring is half full: write from a background thread from now on (called by the bus, once)."""
+        if self._thread is None and not self._closed:
+            self._thread = threading.Thread(target=self._drain, name="can-log", daemon=True)
+            self._thread.start()
 
     def flush(self) -> int:
-        """Write every recorded frame to the listener now; returns how many."""
+        """Write every frame recorded so far to the listener, in send order; returns how many."""
         with self._flush_lock:
-            ready, free, listener = self._ready, self._free, self.listener
-            n = 0
-            while ready:
-                i = ready.popleft()
-                f = int(self._flags[i])
-                ln = int(self._len[i])
-                msg = can.Message(
-                    timestamp=float(self._ts[i]),
-                    arbitration_id=int(self._id[i]),
-                    is_extended_id=bool(f & _EXT),
-                    is_remote_frame=bool(f & _RTR),
-                    is_error_frame=bool(f & _ERR),
-                    is_fd=bool(f & _FD),
-                    dlc=int(self._dlc[i]),
-                    data=bytes(self._data[i, :ln]),
-                    check=False,
-                )
-                free.append(i)
-                listener.on_message_received(msg)
-                n += 1
-            self.written += n
-            return n
+            frames = [f for r in self._rings for f in r.take()]
+            frames.sort(key=lambda f: (f[0], f[1]))
+            for ts, _seq, arb, flags, dlc, data in frames:
+                self.listener.on_message_received(can.Message(
+                    timestamp=ts, arbitration_id=arb, is_extended_id=bool(flags & _EXT),
+                    is_remote_frame=bool(flags & _RTR), is_error_frame=bool(flags & _ERR), is_fd=bool(flags & _FD),
+                    dlc=dlc, data=data, check=False))
+            self.written += len(frames)
+            return len(frames)
 
     def _drain(self) -> None:
         while not self._closed:
-            self._wake.wait(0.5)
-            self._wake.clear()
-            if len(self._ready) > self._half:
-                self.flush()
+            self.flush()
+            time.sleep(0.25)
 
     def close(self) -> None:
         """Detach from the channel, write what is left, stop the listener (idempotent)."""
@@ -336,10 +377,12 @@ class FrameLog:
         with _lock:
             if self._ch.log is self:
                 self._ch.log = None
+                for bus in self._ch.buses:
+                    bus._log_ring = None
             if not self._ch.buses:
                 _channels.pop(self._ch.name, None)
-        self._wake.set()
-        self._thread.join(timeout=5.0)
+        if self._thread is not None:
+            self._thread.join(timeout=5.0)
         self.flush()
         self.listener.stop()
 

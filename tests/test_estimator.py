@@ -20,7 +20,6 @@ from hypothesis import strategies as st
 
 from firmware_py import estimator as estimator_module
 from firmware_py.estimator import (
-    FilterpyWheelEstimator,
     OmniOdometry,
     StateEstimator,
     WheelStateEstimator,

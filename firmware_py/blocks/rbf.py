@@ -45,9 +45,11 @@ class RBFNetwork:
         self._dW = np.empty((n_out, N))
         self._ones = np.ones((N, 1))
         self._Z = np.zeros((1, dim))  # the input, as a row
+        self._z = self._Z[0]
         self._Zrep = np.empty((N, dim))  # every row = Z
         self._S_row = self.S.reshape(1, N)
         self._k_eta = np.array(self.neg_inv_eta2)  # 0-d: scalar operands without conversion
+        self._one = np.array(1.0)
         self._k_gain = np.array(0.0)
         self._k_decay = np.array(0.0)
         self._s_src: np.ndarray | None = None
@@ -60,7 +62,7 @@ class RBFNetwork:
 
     def basis(self, Z: np.ndarray | list[float]) -> np.ndarray:
         """S(Z) into ``self.S`` (eq. 17): S_j = exp(−‖Z − μ_j‖² / η²)."""
-        z, dim = self._Z[0], self.dim
+        z, dim = self._z, self.dim
         k = 0
         while k < dim:  # (no range object: nothing allocated)
             z[k] = Z[k]
@@ -70,11 +72,14 @@ class RBFNetwork:
         np.subtract(self.centres, self._Zrep, out=D)  # μ_j − Z
         np.square(D, out=D)
         cols, q = self._D_cols, self._q
-        np.copyto(q, cols[0])
-        k = 1
-        while k < dim:
-            np.add(q, cols[k], out=q)  # Σ_k (…)², in the order of np.add.reduce over a row
-            k += 1
+        if dim == 1:
+            np.multiply(cols[0], self._one, out=q)
+        else:
+            np.add(cols[0], cols[1], out=q)  # Σ_k (…)², in the order of np.add.reduce over a row
+            k = 2
+            while k < dim:
+                np.add(q, cols[k], out=q)
+                k += 1
         np.multiply(q, self._k_eta, out=q)
         np.exp(q, out=self.S)
         return self.S

@@ -141,8 +141,8 @@ class DSCController(Controller):
             return self._safe("non-finite torque demand")
         sig, tau = self.signals, self.tau
         if self.saturating:
-            clip = self.sat.clip
-            t0, t1, t2 = clip(0, v0), clip(1, v1), clip(2, v2)  # eq. 7–8: τ = sat(v)
+            sat = self.sat  # (a bound method kept in a local would be an allocation)
+            t0, t1, t2 = sat.clip(0, v0), sat.clip(1, v1), sat.clip(2, v2)  # eq. 7–8: τ = sat(v)
         else:
             t0, t1, t2 = v0, v1, v2
         tau[0], tau[1], tau[2] = t0, t1, t2
