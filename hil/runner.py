@@ -215,6 +215,9 @@ def run_hil(cfg: Config, o: HILOptions) -> tuple[dict[str, Any], int]:
                                        cpus=list(lc.cpus) or None, gc_freeze=False)
             for line in rt_report:
                 print(f"omr run: {line}", file=sys.stderr)
+        if cfg.loop.clock == "realtime":  # (the CAN log of an in-process run is written at its end)
+            print(f"omr {'run' if o.robot else 'hil'}: loop starting ({1.0 / cfg.sim.Ts:g} Hz realtime, "
+                  f"{duration:g} s)", file=sys.stderr, flush=True)
         try:
             w0 = time.perf_counter()
             res = loop.run(duration)

@@ -66,15 +66,19 @@ def _start(out: Path, config: Path) -> tuple[subprocess.Popen[bytes], Path, Path
     return proc, stdout, stderr
 
 
-def _wait_running(proc: subprocess.Popen[bytes], log: Path, t0: float, limit_s: float = 25.0) -> bool:
-    """True once the loop is running: the BLF log has its first compressed block on disk (python-can writes
-    one per ~128 KiB of frames: ~2700 frames, ~0.9 s of the loop at 500 Hz; start-up sends a few dozen, and
-    the signal handlers are installed before the loop starts) and MIN_RUN_S have passed."""
+def _wait_running(proc: subprocess.Popen[bytes], log: Path, stderr: Path, t0: float, limit_s: float = 25.0) -> bool:
+    """True once the loop is running and MIN_RUN_S have passed: the runner's "loop starting" line is on stderr
+    (printed after the signal handlers are installed, right before the loop), or — when the CAN log is streamed
+    during the run (a log bus) — the BLF log has its first compressed block on disk."""
     while time.monotonic() - t0 < limit_s:
         if proc.poll() is not None:
             return False
-        if time.monotonic() - t0 >= MIN_RUN_S and log.is_file() and log.stat().st_size > 0:
-            return True
+        if time.monotonic() - t0 >= MIN_RUN_S:
+            if "loop starting" in stderr.read_text(errors="replace"):
+                time.sleep(0.5)  # into the loop
+                return True
+            if log.is_file() and log.stat().st_size > 0:
+                return True
         time.sleep(0.05)
     return False
 
@@ -84,7 +88,7 @@ def _attempt(out: Path, config: Path) -> dict:
     t0 = time.monotonic()
     folder = out / "blf-dsc"
     try:
-        running = _wait_running(proc, folder / "can.blf", t0)
+        running = _wait_running(proc, folder / "can.blf", stderr, t0)
         if not running:
             if proc.poll() is None:
                 raise AssertionError(f"the HIL did not start within 25 s: {stderr.read_text()[-2000:]}")
