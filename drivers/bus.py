@@ -110,6 +110,9 @@ def _open_socketcand(channel: str, kw: dict[str, Any]) -> can.BusABC:
     if not channel:
         raise BusOpenError("socketcand needs a channel: the CAN interface name on the hub's side (e.g. vcan0)")
     _probe_tcp(host, port, connect_timeout_s)
+    # TCP_NODELAY (+ QUICKACK after reads): without it Nagle holds each small frame write until the previous one
+    # is acknowledged, which the peer's delayed ACK postpones by up to 40 ms
+    kw.setdefault("tcp_tune", True)
     try:
         return can.Bus(interface="socketcand", channel=channel, host=host, port=port, ignore_config=True, **kw)
     except TimeoutError as e:

@@ -6,6 +6,7 @@ under User-Mode Linux where imports are many times slower.
 
 from __future__ import annotations
 
+import contextlib
 import os
 import signal
 import tempfile
@@ -22,8 +23,12 @@ from hil.plant_sim import PlantSimulator
 
 
 def run_plant(cfg: Config, bus_kind: str, channel: str, protocol: str, clock: str, duration: float,
-              faults_path: Path | None, log: Path | None, port: int | None) -> int:
-    """``omr plant``: the plant simulator alone, answering on the bus until duration or SIGTERM."""
+              faults_path: Path | None, log: Path | None, port: int | None, can_log: Path | None = None) -> int:
+    """``omr plant``: the plant simulator alone, answering on the bus until duration or SIGTERM.
+
+    ``can_log``: also log every frame on the bus to this file (a listening bus and python-can's Notifier in
+    this process, so that the controller's process has no logging thread competing with its loop).
+    """
     faults = None
     if faults_path is not None:
         from hil.faults import FaultInjector, load_faults
@@ -37,7 +42,16 @@ def run_plant(cfg: Config, bus_kind: str, channel: str, protocol: str, clock: st
     old = {s: signal.signal(s, on_signal) for s in (signal.SIGINT, signal.SIGTERM)}
     kw: dict[str, Any] = {"host": "127.0.0.1", "port": port or cfg.bus.port} if bus_kind == "socketcand" else {}
     try:
-        with open_bus(bus_kind, channel, **kw) as bus:
+        with contextlib.ExitStack() as stack:
+            bus = stack.enter_context(open_bus(bus_kind, channel, **kw))
+            if can_log is not None:
+                import can
+
+                from hil.runner import _OneBusLog  # (the one-bus channel fix of the runner's own log)
+
+                log_bus = stack.enter_context(open_bus(bus_kind, channel, **kw))
+                notifier = can.Notifier(log_bus, [_OneBusLog(can.Logger(str(can_log)))], timeout=0.05)
+                stack.callback(notifier.stop)  # stops (flushes, closes) the writer; before the bus closes
             plant = PlantSimulator(cfg, bus, protocol, frame_hook=faults.hook if faults else None,
                                    lockstep=clock == "lockstep",
                                    periodic_heartbeat=bus_kind == "socketcan" and clock == "realtime" and not faults)

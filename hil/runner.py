@@ -137,9 +137,13 @@ def run_hil(cfg: Config, o: HILOptions) -> tuple[dict[str, Any], int]:
             functools.partial(open_bus, cfg.bus.interface, channel, **bus_kw)
         robot_bus = stack.enter_context(open_one())
         log_path = out / f"can.{o.log_format}"
-        stop_log = start_can_log(_OneBusLog(can.Logger(str(log_path))), channel,
-                                 in_process and cfg.hil.virtual_bus == "inproc", open_one)
-        stack.callback(stop_log)
+        if in_process or o.robot:
+            stop_log = start_can_log(_OneBusLog(can.Logger(str(log_path))), channel,
+                                     in_process and cfg.hil.virtual_bus == "inproc", open_one)
+            stack.callback(stop_log)
+        else:  # the plant's process writes the log (no logging thread in this process, next to the loop)
+            def stop_log() -> None:
+                pass
 
         plant: PlantSimulator | None = None
         plant_thread: threading.Thread | None = None
@@ -160,7 +164,7 @@ def run_hil(cfg: Config, o: HILOptions) -> tuple[dict[str, Any], int]:
         else:
             cfg_path = out / "config.yaml"
             cfg_path.write_text(yaml.safe_dump(to_dict(cfg), sort_keys=False))
-            cmd = _plant_command(cfg_path, cfg, o, plant_log, duration, port)
+            cmd = [*_plant_command(cfg_path, cfg, o, plant_log, duration, port), "--can-log", str(log_path)]
             proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=open(out / "plant.stderr", "wb"))
             stack.callback(_end_process, proc)
 

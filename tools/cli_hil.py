@@ -37,6 +37,8 @@ def add_parsers(sub: Any) -> None:
     p.add_argument("--duration", type=float, default=3600.0, help="stop after this many seconds (or SIGTERM)")
     p.add_argument("--faults", type=Path, default=None)
     p.add_argument("--log", type=Path, default=None, help="write the true state history here (.npz)")
+    p.add_argument("--can-log", type=Path, default=None,
+                   help="write every frame on the bus here (.blf/.asc): the HIL's CAN log, out of the loop's process")
     p.add_argument("--port", type=int, default=None, help="socketcand hub port")
 
     r = sub.add_parser("run", help="the real robot (socketcan), with the safety supervisor")
@@ -98,7 +100,7 @@ def cmd_plant(a: argparse.Namespace) -> int:
     cfg = load_config(a.config)
     _check_faults(a.faults)
     return run_plant(cfg, a.bus, a.channel, a.protocol or cfg.motors.protocol, a.clock, a.duration, a.faults,
-                     a.log, a.port)
+                     a.log, a.port, can_log=a.can_log)
 
 
 def cmd_run(a: argparse.Namespace) -> int:
