@@ -267,7 +267,9 @@ class LoopConfig:
     lockstep_timeout_s: float = param(0.5, "lockstep across processes: longest wait for a cycle's feedback", "s",
                                       gt=0)
     spin_s: float = param(0.0002, "realtime: busy-wait before each deadline", "s", ge=0, le=0.01)
-    sched_fifo: bool = param(False, "realtime: SCHED_FIFO (needs root or CAP_SYS_NICE)")
+    sched_fifo: bool = param(True, "realtime (omr run, omr hil --clock realtime): SCHED_FIFO for the loop, and one "
+                             "priority below for the HIL plant; needs root or CAP_SYS_NICE, else one warning line "
+                             "and the run goes on")
     priority: int = param(50, "SCHED_FIFO priority", "", ge=1, le=99)
     mlockall: bool = param(False, "realtime: lock all memory (mlockall)")
     cpus: tuple[int, ...] = param((), "realtime: CPU affinity (empty: unchanged)")
@@ -280,8 +282,11 @@ class EstimatorConfig:
     """Kalman filter per wheel (filterpy) and odometry."""
 
     encoder_cpr: int = param(8192, "encoder counts per motor revolution", "", ge=1)
-    angle_sigma: float = param(0.0, "std of a wheel-angle reading; 0: the encoder's quantisation (2π/cpr/N)/√12. "
-                               "Realtime: add ω·(timing jitter)", "rad", ge=0)
+    angle_sigma: float = param(0.0, "std of a wheel-angle reading; 0: the encoder's quantisation (2π/cpr/N)/√12, "
+                               "and with loop.clock realtime also ω_max·timing_sigma_s (ω_max: the wheel speed at "
+                               "the constraints.kc2 bounds)", "rad", ge=0)
+    timing_sigma_s: float = param(0.0005, "realtime: std of when a reading was taken, as the loop knows it (bus "
+                                  "timestamp against sampling): an angle error of ω·this", "s", ge=0, le=0.1)
     speed_sigma: float = param(0.05, "std of a speed measurement", "rad/s", gt=0)
     accel_psd: float = param(2.0, "process noise: white wheel-acceleration PSD", "(rad/s²)²/Hz", gt=0)
     use_speed: bool = param(True, "also use the driver's speed measurement (not only the angle)")
@@ -298,6 +303,8 @@ class HILConfig:
     pos_noise_counts: float = param(0.0, "encoder angle noise std (before quantisation)", "counts", ge=0)
     vel_noise: float = param(0.0, "speed measurement noise std", "rev/s", ge=0)
     seed: int = param(1, "random seed of noise and faults", "", ge=0)
+    switch_interval_s: float = param(0.0005, "realtime in-process plant: sys.setswitchinterval while the loop runs "
+                                     "(the longest a thread waits for the GIL held by the other)", "s", gt=0, le=0.1)
     virtual_bus: str = param(
         "inproc",
         "--bus virtual transport: inproc (hil/inproc_bus.py: preallocated frames, no copy per receiver, the CAN "

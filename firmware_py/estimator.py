@@ -55,6 +55,35 @@ def wheel_input_matrix(p: RobotParams) -> np.ndarray:
     return wheel_matrix(0.0, p.L) @ input_matrix(0.0, p)
 
 
+def realtime_angle_sigma(params: RobotParams, kc2: Sequence[float], resolution_sigma: float,
+                         timing_sigma_s: float) -> float:
+    """The std of a wheel-angle reading in a realtime loop: quantisation and timing, √(σ_q² + (ω_max σ_t)²).
+
+    A reading's angle is carried to the loop's time by its measured age, so an error σ_t in the age is an angle
+    error ω σ_t; ω_max is the largest wheel speed within the velocity bounds kc2 (eq. 2:
+    |ω_w| ≤ (√(vx² + vy²) + L |ω|) / r). Modelling it keeps the filter from reading a timing error as a speed
+    (with the quantisation σ alone, ≈ 1e-5 rad for a DJI M3508, a 1 ms slip at 2.5 rad/s looks like 2.5 rad/s).
+
+    Parameters
+    ----------
+    params : RobotParams
+        Nominal r, L.
+    kc2 : sequence of 3 float
+        Velocity bounds [m/s, m/s, rad/s].
+    resolution_sigma : float
+        Quantisation σ of the angle [rad, wheel side].
+    timing_sigma_s : float
+        σ of a reading's time as the loop knows it [s].
+    """
+    w_max = (math.hypot(kc2[0], kc2[1]) + params.L * abs(kc2[2])) / params.r
+    return math.sqrt(resolution_sigma**2 + (w_max * timing_sigma_s) ** 2)
+
+
+def quantisation_sigma(encoder_cpr: int, gear_ratio: float) -> float:
+    """σ of one count, (2π / (encoder_cpr · gear_ratio)) / √12 [rad, wheel side]."""
+    return TWO_PI / (encoder_cpr * gear_ratio) / math.sqrt(12.0)
+
+
 def _floor(x: float) -> float:
     """⌊x⌋ as a float (exact for |x| < 2⁵²; no int object, unlike math.floor)."""
     return x - x % 1.0
@@ -126,8 +155,8 @@ class _WheelFilterModel:
         self.gear_ratio = float(gear_ratio)
         #: Wrap period of the angle input [rad, wheel side]; 0 when the input is continuous.
         self.angle_period = TWO_PI / self.gear_ratio if wrapped_angle else 0.0
-        resolution = TWO_PI / (encoder_cpr * self.gear_ratio)
-        self.angle_sigma = resolution / math.sqrt(12.0) if angle_sigma is None else float(angle_sigma)
+        q = quantisation_sigma(encoder_cpr, self.gear_ratio)
+        self.angle_sigma = q if angle_sigma is None else float(angle_sigma)
         self.speed_sigma = float(speed_sigma)
         self.accel_psd = float(accel_psd)
         self.init_speed_sigma = float(init_speed_sigma)

@@ -272,6 +272,11 @@ class ControlLoop:
                     gc.enable()
         timing = stats.summary(None)  # lockstep has no deadlines; realtime misses come from DeadlineClock
         timing["skipped_periods"] = deadline.skipped if deadline is not None else 0
+        # the loop's stalls: intervals between consecutive wake-ups longer than Ts by more than 1, 5, 20, 50 ms
+        m = min(stats.cycles, len(stats.t_wake))
+        gaps = np.diff(stats.t_wake[:m]) - Ts if m > 1 else np.zeros(0)
+        timing["gaps_over_ms"] = {str(g): int((gaps > g * 1e-3).sum()) for g in (1, 5, 20, 50)}
+        timing["max_gap_ms"] = float(gaps.max() * 1e3) if len(gaps) else 0.0
         # the start-up of the run itself: garbage collection and freeze, then up to the first cycle
         timing["startup_ms"] = {"gc": 1e3 * t_gc, "total": 1e3 * (t_first - t_run0)}
         for j in range(3):

@@ -108,6 +108,9 @@ class MotorDriverEmulator(ABC):
         self.dropped = 0
         self._pending: list[tuple[float, int, can.Message]] = []
         self._seq = 0
+        #: added to ``now`` in the timestamp of every frame sent: a realtime plant passes the drivers' clock as
+        #: time since its start and sets this to that start on the bus timestamps' clock (time.time())
+        self.stamp_offset = 0.0
 
     # ---- public ----------------------------------------------------------------------------------
 
@@ -177,8 +180,9 @@ class MotorDriverEmulator(ABC):
             self.plant.set_wheel_torques(t[0], t[1], t[2])
 
     def _emit(self, msg: can.Message, now: float) -> None:
-        """Send ``msg`` (stamped ``now``) through the fault hook, if any."""
-        msg.timestamp = now
+        """Send ``msg`` (stamped ``now``: when it was sampled) through the fault hook, if any; a frame the hook
+        delays is stamped with the time it is sent (its arrival on the bus)."""
+        msg.timestamp = now + self.stamp_offset
         hook = self.frame_hook
         if hook is None:
             self._send(msg)
@@ -200,7 +204,9 @@ class MotorDriverEmulator(ABC):
     def _flush(self, now: float) -> None:
         pending = self._pending
         while pending and pending[0][0] <= now:
-            self._send(heapq.heappop(pending)[2])
+            when, _, msg = heapq.heappop(pending)
+            msg.timestamp = when + self.stamp_offset
+            self._send(msg)
 
 
 class CyclicSchedule:

@@ -64,8 +64,9 @@ def run_plant(cfg: Config, bus_kind: str, channel: str, protocol: str, clock: st
             try:
                 if clock == "lockstep":
                     plant.lockstep_serve(expected_frames=_torque_frames(protocol), stop=stop)
-                else:
-                    plant.run_realtime(stop, duration)
+                else:  # SCHED_FIFO as the loop's, one priority below (config loop.sched_fifo, loop.priority)
+                    fifo = cfg.loop.priority - 1 if cfg.loop.sched_fifo and cfg.loop.priority > 1 else None
+                    plant.run_realtime(stop, duration, fifo_priority=fifo)
             finally:
                 timer.cancel()
                 if log is not None:

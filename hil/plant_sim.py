@@ -10,6 +10,7 @@ behind a motor-driver emulator that answers on the bus exactly as the real drive
 
 from __future__ import annotations
 
+import os
 import threading
 import time
 from typing import Any
@@ -87,6 +88,7 @@ class PlantSimulator:
         #: the experiment starts with the first torque command on the bus (the controller's start-up):
         #: until then a realtime plant stands at its initial state instead of coasting away
         self.started = False
+        self._t_start_hint: float | None = None  # realtime: when the first torque command was sent
         #: applied-torque log for the true-state trace: rows t, x1, x2, tau (filled by the caller's choice)
         self.history: list[tuple[float, ...]] = [(0.0, *self.body.s[:6], 0.0, 0.0, 0.0)]
         self.record = False
@@ -153,35 +155,41 @@ class PlantSimulator:
             em.tick(drv_t)
             em.feedback_now(drv_t)
 
-    def run_realtime(self, stop: threading.Event, duration: float | None = None, rate_hz: float | None = None) -> None:
+    def run_realtime(self, stop: threading.Event, duration: float | None = None, rate_hz: float | None = None,
+                     fifo_priority: int | None = None) -> None:
         """Wall-clock plant: every period handle frames, integrate to now, send what is due.
 
         The drivers' clock (cyclic frames, watchdog) is wall time since this call; the plant's own time
         starts with the first applied torque (:attr:`started`), so that the robot stands still while the
-        controller starts up, and ``self.t`` is then the experiment's time.
+        controller starts up, and ``self.t`` is then the experiment's time. ``fifo_priority``: run this thread
+        under SCHED_FIFO at that priority (emulated drives do not stall when the machine is busy; where it is
+        not permitted the thread stays as it is).
         """
+        if fifo_priority is not None:
+            try:
+                os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(fifo_priority))  # this thread only
+            except (OSError, AttributeError):
+                pass
         rate = rate_hz or max(1.0 / self.Ts, self.cfg.hil.encoder_rate_hz)
         clock = DeadlineClock(1.0 / rate, spin_s=0.0)  # no busy-wait: it would hold the GIL from the loop
         em = self.emulator
         perf = time.perf_counter
         w0 = perf()
-        # the drivers' clock is time.time() (the clock of bus timestamps): a frame is stamped with the moment
-        # its values were sampled (this wake-up), as a drive samples and sends at once, not with whenever this
-        # thread got to send it (a bus that preserves timestamps carries the stamp to the controller)
-        epoch = time.time() - w0
+        # the drivers' clock is the time since this call; each frame is stamped with the moment its values were
+        # sampled (this wake-up) on the bus timestamps' clock (time.time()), as a drive samples and sends at once
+        # — not with whenever this thread got to send it (a bus that preserves timestamps carries the stamp)
+        em.stamp_offset = time.time() - (perf() - w0)
         t_start: float | None = None
-        em.feedback_now(w0 + epoch)
+        em.feedback_now(0.0)
         while not stop.is_set():
             clock.wait()
-            p = perf()
-            wall = p - w0
-            now = p + epoch
+            wall = perf() - w0
             if duration is not None and wall > duration:
                 break
-            self._handle_queued(now)
+            self._handle_queued(wall)
             if self.started:
                 if t_start is None:
-                    t_start = wall
+                    t_start = wall if self._t_start_hint is None else self._t_start_hint
                 # integrate to this very moment (whole periods, then the remainder), so that the frames sent
                 # now carry the state at their timestamp
                 while self.t + self.Ts <= wall - t_start:
@@ -189,10 +197,14 @@ class PlantSimulator:
                 rest = wall - t_start - self.t
                 if rest > 1e-7:
                     self.advance(rest)
-            em.tick(now)
+            em.tick(wall)
 
     def _handle_queued(self, now: float) -> None:
-        """Handle every frame already on the bus; the first torque command starts the experiment."""
+        """Handle every frame already on the bus; the first torque command starts the experiment.
+
+        It starts when that frame was sent (its bus timestamp on the drivers' clock, where known), not when this
+        thread got to it: the loop's start-up may have held the GIL meanwhile.
+        """
         em = self.emulator
         recv = em.bus.recv
         for _ in range(10_000):
@@ -201,6 +213,8 @@ class PlantSimulator:
                 break
             if em.handle(msg, now) and not self.started and em.is_torque_command(msg):
                 self.started = True
+                sent = msg.timestamp - em.stamp_offset
+                self._t_start_hint = sent if em.stamp_offset and now - 1.0 < sent <= now else now
 
     def true_state(self) -> np.ndarray:
         return np.array(self.body.s[:6])

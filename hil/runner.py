@@ -35,7 +35,7 @@ from drivers.protocol import frame_bits, get_protocol
 from firmware_py.config import Config, feasibility_problems, to_dict
 from firmware_py.controllers import SIGNALS, make_controller
 from firmware_py.controllers.base import N_SIGNALS
-from firmware_py.estimator import StateEstimator, WheelStateEstimator
+from firmware_py.estimator import StateEstimator, WheelStateEstimator, quantisation_sigma, realtime_angle_sigma
 from firmware_py.loop import TELEMETRY_COLUMNS, ControlLoop, LoopResult
 from firmware_py.metrics import TRACE_COLUMNS, run_metrics, write_metrics, write_trace
 from firmware_py.safety import SafetySupervisor, install_signal_handlers
@@ -78,9 +78,14 @@ def make_estimator(cfg: Config) -> StateEstimator:
     p = cfg.robot.params()
     e = cfg.estimator
     # the motor group hands over multi-turn wheel angles (it unwraps DJI's 13-bit rotor angle)
+    gear = cfg.motors.drives().gear_ratio[0]
+    angle_sigma = e.angle_sigma or None
+    if angle_sigma is None and cfg.loop.clock == "realtime":  # quantisation and timing (config reference)
+        angle_sigma = realtime_angle_sigma(p, cfg.constraints.kc2, quantisation_sigma(e.encoder_cpr, gear),
+                                           e.timing_sigma_s)
     wheels = WheelStateEstimator(
-        p, encoder_cpr=e.encoder_cpr, gear_ratio=cfg.motors.drives().gear_ratio[0], wrapped_angle=False,
-        speed_sigma=e.speed_sigma, accel_psd=e.accel_psd, angle_sigma=e.angle_sigma or None,
+        p, encoder_cpr=e.encoder_cpr, gear_ratio=gear, wrapped_angle=False,
+        speed_sigma=e.speed_sigma, accel_psd=e.accel_psd, angle_sigma=angle_sigma,
     )
     return StateEstimator(p, wheels)
 
@@ -204,21 +209,25 @@ def run_hil(cfg: Config, o: HILOptions) -> tuple[dict[str, Any], int]:
             after_send = plant.lockstep_cycle
             plant.emulator.feedback_now(0.0)
         elif plant is not None:
+            # the emulated drives must not stall while the loop runs: their thread gets SCHED_FIFO too, one
+            # priority below the loop (hil/plant_sim.py); the GIL is handed over within hil.switch_interval_s
+            fifo = cfg.loop.priority - 1 if cfg.loop.sched_fifo and cfg.loop.priority > 1 else None
             plant_thread = threading.Thread(target=plant.run_realtime, args=(plant_stop, duration + 2.0),
-                                            daemon=True, name="plant")
-            sys.setswitchinterval(0.0005)
+                                            kwargs={"fifo_priority": fifo}, daemon=True, name="plant")
+            stack.callback(sys.setswitchinterval, sys.getswitchinterval())
+            sys.setswitchinterval(cfg.hil.switch_interval_s)
             plant_thread.start()
         loop = ControlLoop(cfg, ctrl, group, est, safety, cfg.loop.clock, after_send=after_send,
                            true_state=(plant.true_state if plant is not None and after_send else None))
         restore = install_signal_handlers(safety)
         stack.callback(restore)  # a signal while the results are written only sets the (spent) stop flag
         rt_report: list[str] = []
-        if o.robot:
+        if o.robot or cfg.loop.clock == "realtime":  # the loop's real-time measures, as on the robot
             lc = cfg.loop
             rt_report = realtime_setup(sched_fifo=lc.sched_fifo, priority=lc.priority, mlockall=lc.mlockall,
                                        cpus=list(lc.cpus) or None, gc_freeze=False)
             for line in rt_report:
-                print(f"omr run: {line}", file=sys.stderr)
+                print(f"omr {'run' if o.robot else 'hil'}: {line}", file=sys.stderr)
         if cfg.loop.clock == "realtime":  # (the CAN log of an in-process run is written at its end)
             print(f"omr {'run' if o.robot else 'hil'}: loop starting ({1.0 / cfg.sim.Ts:g} Hz realtime, "
                   f"{duration:g} s)", file=sys.stderr, flush=True)

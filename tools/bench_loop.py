@@ -1,0 +1,298 @@
+"""The real-time budget, before and after, with this machine's floor measured in the same run (issue 9).
+
+One command prints the whole table (≈ 6 min; nothing else should run on the machine meanwhile)::
+
+    .venv/bin/python tools/bench_loop.py                 # before = e53f85d (a throwaway git worktree)
+    .venv/bin/python tools/bench_loop.py --outcomes      # + the realtime outcomes (≈ 10 min more)
+
+Each row is an ``omr hil`` command run from the *before* tree and from this tree, back to back (the before
+tree is ``git worktree add --detach /tmp/omr-bench-base-<sha> <sha>``, run with PYTHONPATH pointing there):
+
+* in-process DJI 1 kHz (``config/hil-dji-1khz.yaml``) and ODrive 1 kHz (``config/paper.yaml --protocol odrive
+  --clock realtime``), 20 s: deadline misses, step p50/p99, phases p50 (collect / estimate / control / send);
+* ``config/paper.yaml --protocol dji --clock realtime`` and ``… odrive … --faults malformed-frames``: the same
+  and how the run ended;
+* the plant in its own process through the socketcand hub (``--bus socketcand``), DJI 1 kHz.
+
+The floor: a bare 1 kHz loop on the same deadline clock with no work at all, SCHED_FIFO (and SCHED_OTHER, what
+an ``omr hil`` loop runs under unless ``loop.sched_fifo`` is set), measured at the start and at the end of the
+run; every miss % is also given as a ratio to the FIFO floor's. A deadline miss is a cycle whose work ended
+after the next deadline (``DeadlineClock``): a stall of 50 ms is one miss and 49 skipped periods.
+
+``--outcomes`` (this tree only unless ``--outcomes-before``): ``omr hil --config config/paper.yaml --protocol P
+--clock realtime --duration 10`` five times per protocol, and every ``config/faults/*.yaml`` five times on the
+realtime virtual bus with paper.yaml, each judged against the scenario's ``expected:`` block.
+
+Not a test: figures drift with the machine's load; the ratios measured in one run hold better.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+from typing import Any
+
+ROOT = Path(__file__).resolve().parents[1]
+BASE_SHA = "e53f85d"
+
+#: (key, label, omr hil arguments); every run adds --duration, --no-figures and --out
+ROWS: list[tuple[str, str, list[str]]] = [
+    ("dji-inproc", "in-process DJI 1 kHz (hil-dji-1khz.yaml)", ["--config", "config/hil-dji-1khz.yaml"]),
+    ("odrive-inproc", "in-process ODrive 1 kHz (paper.yaml, 20 ms timeout)",
+     ["--config", "config/paper.yaml", "--protocol", "odrive", "--clock", "realtime"]),
+    ("dji-paper", "paper.yaml --protocol dji --clock realtime",
+     ["--config", "config/paper.yaml", "--protocol", "dji", "--clock", "realtime"]),
+    ("odrive-malformed", "paper.yaml odrive realtime + malformed-frames",
+     ["--config", "config/paper.yaml", "--protocol", "odrive", "--clock", "realtime",
+      "--faults", "config/faults/malformed-frames.yaml"]),
+    ("dji-socketcand", "plant in its own process, socketcand hub, DJI 1 kHz",
+     ["--config", "config/hil-dji-1khz.yaml", "--bus", "socketcand"]),
+]
+
+
+# --------------------------------------------------------------------------------------------------
+# The floor: a bare 1 kHz loop (run in a child process: python tools/bench_loop.py --floor fifo|other)
+# --------------------------------------------------------------------------------------------------
+
+
+def floor(policy: str, duration: float) -> dict[str, Any]:
+    """A 1 kHz loop doing nothing on the loop's own DeadlineClock; SCHED_FIFO 50 if ``policy == 'fifo'``."""
+    import gc
+
+    import numpy as np
+
+    sys.path.insert(0, str(ROOT))
+    from firmware_py.timing import DeadlineClock, LoopStats
+
+    fifo = "no"
+    if policy == "fifo":
+        try:
+            os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(50))
+            fifo = "yes"
+        except (PermissionError, OSError) as e:
+            fifo = f"refused ({e})"
+    gc.collect()
+    gc.freeze()
+    gc.disable()
+    n = round(duration * 1000)
+    stats = LoopStats(n + 10)
+    clock = DeadlineClock(1e-3, spin_s=2e-4, stats=stats)
+    clock.start()
+    while clock.kf < n:
+        clock.wait()
+    cycles = stats.cycles
+    gaps = np.diff(stats.t_wake[: min(cycles, len(stats.t_wake))])
+    return {
+        "policy": policy, "sched_fifo": fifo, "cycles": cycles, "misses": clock.misses, "skipped": clock.skipped,
+        "miss_pct": 100.0 * clock.misses / max(cycles, 1),
+        "lateness_p99_us": float(np.percentile(stats.lateness_s[:cycles], 99) * 1e6),
+        "max_gap_ms": float((gaps.max() - 1e-3) * 1e3) if len(gaps) else 0.0,
+        "gaps_over_ms": {str(t): int((gaps - 1e-3 > t * 1e-3).sum()) for t in (1, 5, 20, 50)},
+    }
+
+
+def run_floor(policy: str, duration: float) -> dict[str, Any]:
+    p = subprocess.run([sys.executable, __file__, "--floor", policy, "--duration", f"{duration:g}"],
+                       capture_output=True, text=True, timeout=duration + 60)
+    if p.returncode != 0:
+        return {"policy": policy, "error": p.stderr[-500:]}
+    return json.loads(p.stdout)
+
+
+# --------------------------------------------------------------------------------------------------
+# omr hil runs
+# --------------------------------------------------------------------------------------------------
+
+
+def base_tree(sha: str) -> Path:
+    """A detached worktree of ``sha`` under /tmp (made once, reused)."""
+    path = Path(tempfile.gettempdir()) / f"omr-bench-base-{sha}"
+    if not (path / "firmware_py").is_dir():
+        subprocess.run(["git", "-C", str(ROOT), "worktree", "add", "--detach", "--force", str(path), sha],
+                       check=True, capture_output=True)
+    return path
+
+
+def omr_hil(tree: Path, args: list[str], duration: float, out: Path) -> dict[str, Any]:
+    """Run ``python -m firmware_py hil ARGS`` from ``tree`` (PYTHONPATH=tree); its metrics, or the error."""
+    env = dict(os.environ, PYTHONPATH=str(tree))
+    cmd = [sys.executable, "-m", "firmware_py", "hil", *args, "--duration", f"{duration:g}", "--no-figures",
+           "--out", str(out)]
+    t0 = time.monotonic()
+    try:
+        p = subprocess.run(cmd, cwd=tree, env=env, capture_output=True, text=True, timeout=duration + 180)
+    except subprocess.TimeoutExpired:
+        return {"error": "timed out"}
+    wall = time.monotonic() - t0
+    mpath = out / "blf-dsc" / "metrics.json"
+    if not mpath.is_file():
+        return {"error": (p.stderr or p.stdout)[-400:].strip(), "rc": p.returncode}
+    m = json.loads(mpath.read_text())
+    loop = m.get("loop", {})
+    steps = m.get("steps", 0)
+    ph = loop.get("phase_us", {})
+    s = m.get("safety", {})
+    return {
+        "rc": p.returncode, "wall_s": wall, "steps": steps, "expected_steps": round(duration * 1000),
+        "misses": loop.get("deadline_misses"), "miss_pct": 100.0 * loop.get("deadline_misses", 0) / max(steps, 1),
+        "skipped": loop.get("skipped_periods"), "rate_hz": loop.get("rate_hz"),
+        "step_p50": loop.get("step_us", {}).get("p50"), "step_p99": loop.get("step_us", {}).get("p99"),
+        "phases_p50": [ph.get(k, {}).get("p50") for k in ("collect", "estimate", "control", "send")],
+        "phases_p99": [ph.get(k, {}).get("p99") for k in ("collect", "estimate", "control", "send")],
+        "stop_reason": s.get("stop_reason"), "stop_time_s": s.get("stop_time_s"), "stop_detail": s.get("stop_detail"),
+        "max_loop_gap_ms": s.get("max_loop_gap_ms"), "startup_ms": loop.get("startup_ms"),
+        "max_state_ratio": m.get("max_state_ratio"), "violation_time_s": m.get("violation_time_s"),
+        "gaps_over_ms": loop.get("gaps_over_ms"),
+    }
+
+
+def _f(v: Any, fmt: str = "{:.0f}") -> str:
+    return "—" if v is None else fmt.format(v)
+
+
+def cell(r: dict[str, Any]) -> tuple[str, str, str, str]:
+    """(misses, step p50/p99, phases p50, outcome) of one run, for the table."""
+    if "error" in r:
+        return ("error", "", "", r["error"].replace("\n", " ")[:60])
+    ph = "/".join(_f(v) for v in r["phases_p50"])
+    end = r["stop_reason"] or "?"
+    if end != "completed":
+        end += f" at {_f(r['stop_time_s'], '{:.2f}')} s"
+    return (f"{r['misses']} ({r['miss_pct']:.2f} %)", f"{_f(r['step_p50'])} / {_f(r['step_p99'])}", ph, end)
+
+
+# --------------------------------------------------------------------------------------------------
+# Outcomes: paper.yaml realtime 5×, fault scenarios 5×
+# --------------------------------------------------------------------------------------------------
+
+
+def judge_fault(r: dict[str, Any], expected: dict[str, Any]) -> tuple[bool, str]:
+    if "error" in r:
+        return False, "error: " + r["error"][:80]
+    reason = r["stop_reason"]
+    held = (r.get("violation_time_s") or {}) == {"x1": 0.0, "x2": 0.0}
+    if expected.get("outcome", "completes") == "completes":
+        ok = reason == "completed" and r["rc"] == 0 and held
+    else:
+        ok = reason == expected.get("stop_reason") and r["rc"] == 1 and held
+    what = reason if reason == "completed" else f"{reason} at {_f(r['stop_time_s'], '{:.3f}')} s"
+    return ok, what + ("" if held else " (a bound was crossed)")
+
+
+def outcomes(tree: Path, tmp: Path, runs: int, duration: float, label: str) -> list[str]:
+    import yaml
+
+    lines = [f"### Realtime outcomes ({label}: {tree})", "",
+             "| command | expected | outcomes | as expected |", "|---|---|---|---|"]
+    for proto in ("odrive", "dji"):
+        res = []
+        for k in range(runs):
+            r = omr_hil(tree, ["--config", "config/paper.yaml", "--protocol", proto, "--clock", "realtime"],
+                        duration, tmp / f"{label}-paper-{proto}-{k}")
+            ok, what = judge_fault(r, {"outcome": "completes"})
+            res.append((ok, what + ("" if "error" in r else f", {r['miss_pct']:.1f} % misses")))
+        lines.append(f"| paper.yaml --protocol {proto} --clock realtime --duration {duration:g} | completes | "
+                     + "; ".join(w for _, w in res) + f" | {sum(ok for ok, _ in res)}/{runs} |")
+    for f in sorted((tree / "config" / "faults").glob("*.yaml")):
+        exp = (yaml.safe_load(f.read_text()) or {}).get("expected", {})
+        res = []
+        for k in range(runs):
+            r = omr_hil(tree, ["--config", "config/paper.yaml", "--clock", "realtime", "--faults",
+                               f"config/faults/{f.name}"], duration, tmp / f"{label}-{f.stem}-{k}")
+            res.append(judge_fault(r, exp))
+        want = exp.get("outcome", "completes") + (f" ({exp['stop_reason']})" if exp.get("stop_reason") else "")
+        lines.append(f"| faults/{f.name} (odrive, realtime, {duration:g} s) | {want} | "
+                     + "; ".join(w for _, w in res) + f" | {sum(ok for ok, _ in res)}/{runs} |")
+    return lines
+
+
+# --------------------------------------------------------------------------------------------------
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--duration", type=float, default=20.0, help="seconds per timed run (default 20)")
+    ap.add_argument("--base", default=BASE_SHA, help=f"the 'before' commit (default {BASE_SHA})")
+    ap.add_argument("--base-tree", type=Path, default=None, help="use this checkout as 'before' instead")
+    ap.add_argument("--rows", default=",".join(k for k, _, _ in ROWS),
+                    help="comma-separated subset of: " + ", ".join(k for k, _, _ in ROWS))
+    ap.add_argument("--no-before", action="store_true", help="only this tree")
+    ap.add_argument("--outcomes", action="store_true", help="also the realtime outcomes (5 runs each)")
+    ap.add_argument("--outcomes-before", action="store_true", help="the outcomes of the before tree as well")
+    ap.add_argument("--runs", type=int, default=5, help="runs per outcome (default 5)")
+    ap.add_argument("--json", type=Path, default=None, help="also write every figure here")
+    ap.add_argument("--floor", choices=("fifo", "other"), help=argparse.SUPPRESS)
+    a = ap.parse_args(argv)
+    if a.floor:
+        print(json.dumps(floor(a.floor, a.duration)))
+        return 0
+    keys = [k for k in a.rows.split(",") if k]
+    unknown = set(keys) - {k for k, _, _ in ROWS}
+    if unknown:
+        ap.error(f"--rows: unknown {', '.join(sorted(unknown))}")
+    after = ROOT
+    before = None if a.no_before else (a.base_tree or base_tree(a.base))
+    tmp = Path(tempfile.mkdtemp(prefix="omr-bench-loop-"))
+    load = os.getloadavg()
+    print(f"# tools/bench_loop.py — {time.strftime('%Y-%m-%d %H:%M')}, {os.cpu_count()} CPUs, load average "
+          f"{load[0]:.2f} at the start; before = {before or '—'}, after = {after}; {a.duration:g} s per run",
+          flush=True)
+    report: dict[str, Any] = {"load_start": load, "duration_s": a.duration, "before": str(before), "rows": {}}
+    floors = [run_floor("fifo", a.duration), run_floor("other", a.duration)]
+    for key, label, args in ROWS:
+        if key not in keys:
+            continue
+        row: dict[str, Any] = {"label": label, "args": args}
+        for name, tree in (("before", before), ("after", after)):
+            if tree is not None:
+                row[name] = omr_hil(tree, args, a.duration, tmp / f"{name}-{key}")
+                print(f"  {key} {name}: {cell(row[name])}", file=sys.stderr, flush=True)
+        report["rows"][key] = row
+    floors += [run_floor("fifo", a.duration), run_floor("other", a.duration)]
+    report["floors"] = floors
+    report["load_end"] = os.getloadavg()
+
+    fifo = [f for f in floors if f.get("policy") == "fifo" and "miss_pct" in f]
+    floor_pct = sum(f["miss_pct"] for f in fifo) / len(fifo) if fifo else None
+    out = ["", "| run | before: misses | step p50/p99 µs | phases p50 µs (c/e/c/s) | end "
+           "| after: misses | step p50/p99 µs | phases p50 µs (c/e/c/s) | end | after / floor |",
+           "|---|---|---|---|---|---|---|---|---|---|"]
+    for row in report["rows"].values():
+        b = cell(row["before"]) if "before" in row else ("—",) * 4
+        c = cell(row["after"])
+        r = row["after"]
+        ratio = (f"{r['miss_pct'] / floor_pct:.1f}×" if floor_pct and "miss_pct" in r and floor_pct > 0
+                 else "—")
+        out.append(f"| {row['label']} | " + " | ".join(b) + " | " + " | ".join(c) + f" | {ratio} |")
+    for f in floors:
+        if "error" in f:
+            out.append(f"| floor {f['policy']}: error {f['error'][:60]} |")
+            continue
+        out.append(f"| floor: bare 1 kHz loop, SCHED_{f['policy'].upper()} (fifo: {f['sched_fifo']}) | "
+                   f"{f['misses']} ({f['miss_pct']:.2f} %) | lateness p99 {f['lateness_p99_us']:.0f} µs | "
+                   f"max gap {f['max_gap_ms']:.1f} ms | gaps > 1/5/20/50 ms: "
+                   + "/".join(str(v) for v in f["gaps_over_ms"].values()) + " | | | | | |")
+    est = [report["rows"][k]["after"]["phases_p50"][1] for k in report["rows"]
+           if "phases_p50" in report["rows"][k].get("after", {})]
+    out += ["", f"load average at the end {report['load_end'][0]:.2f}; estimator (3 wheels) p50 in the loop, after: "
+            + ", ".join(_f(v) for v in est) + " µs (target ≤ 25)",
+            "targets: in-process 1 kHz step p50 ≤ 100 µs, p99 ≤ 300 µs; misses < 0.5 % in process, < 1 % with the "
+            "plant in its own process (20 s runs, quiet machine)"]
+    if a.outcomes:
+        trees = [("after", after)] + ([("before", before)] if a.outcomes_before and before else [])
+        for label, tree in trees:
+            out += ["", *outcomes(tree, tmp, a.runs, 10.0, label)]
+    print("\n".join(out))
+    if a.json:
+        a.json.write_text(json.dumps(report, indent=1, default=str))
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
