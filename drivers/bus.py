@@ -12,16 +12,11 @@ Buses are always opened with ``ignore_config=True`` so that a host's ``can.conf`
 from __future__ import annotations
 
 import errno
-import logging
 import socket
 from pathlib import Path
 from typing import Any
 
 import can
-
-# python-can's socketcand client warns on every TCP read that splits a frame ("Got incomplete message"):
-# normal on a stream socket, and noise on a user's console.
-logging.getLogger("can.interfaces.socketcand.socketcand").setLevel(logging.ERROR)
 
 #: The socketcand daemon's default TCP port.
 SOCKETCAND_DEFAULT_PORT = 29536

@@ -426,7 +426,7 @@ def _replace_source(cfg: Config, source: str) -> Config:
 
 
 def load_config(path: str | Path | None = None) -> Config:
-    """Load and validate a YAML config file (``None``: the embedded paper scenario)."""
+    """Load and validate a YAML config file (``None``: the embedded default, :func:`default_config_path`)."""
     if path is None:
         path = default_config_path()
     path = Path(path)
@@ -434,13 +434,35 @@ def load_config(path: str | Path | None = None) -> Config:
     return parse_config(data, source=str(path))
 
 
-def default_config_path() -> Path:
-    """The embedded default: the paper scenario (config/paper.yaml beside the package, or packaged)."""
-    here = Path(__file__).resolve().parent
-    for cand in (here.parent / "config" / "paper.yaml", here / "data" / "paper.yaml"):
+#: the file under config/ that is the embedded default (``omr sim`` without --config)
+DEFAULT_CONFIG_NAME = "paper.yaml"
+
+
+def shipped_config(name: str) -> Path:
+    """A file shipped under ``config/`` (e.g. ``paper.yaml``, ``faults/bus-silence.yaml``).
+
+    One lookup for every layout: an installed wheel carries ``config/`` as the package ``firmware_py.configs``
+    (pyproject.toml); a source checkout or an editable install has ``config/`` beside the packages.
+    """
+    from importlib import resources
+
+    candidates: list[Path] = []
+    try:
+        res = resources.files("firmware_py.configs").joinpath(name)
+        candidates.append(Path(str(res)))
+    except (ModuleNotFoundError, TypeError):
+        pass  # not installed: a plain source checkout
+    candidates.append(Path(__file__).resolve().parent.parent / "config" / name)
+    for cand in candidates:
         if cand.is_file():
             return cand
-    raise ConfigError(["config/paper.yaml not found: pass --config FILE"])
+    raise ConfigError([f"config/{name} not found in this installation ({', '.join(map(str, candidates))}): "
+                       "pass --config FILE"])
+
+
+def default_config_path() -> Path:
+    """The embedded default (``DEFAULT_CONFIG_NAME`` under config/, in a checkout or in the installed wheel)."""
+    return shipped_config(DEFAULT_CONFIG_NAME)
 
 
 def to_dict(obj: Any) -> Any:

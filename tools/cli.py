@@ -4,6 +4,7 @@ for user mistakes."""
 from __future__ import annotations
 
 import argparse
+import logging
 import sys
 from collections.abc import Sequence
 from pathlib import Path
@@ -21,6 +22,9 @@ class UsageError(Exception):
 
 def _parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="omr", description="omni-dsc: BLF neural adaptive DSC for omni robots")
+    p.add_argument("--version", action="version", version=f"%(prog)s (omni-dsc) {version()}")
+    p.add_argument("-v", "--verbose", action="count", default=0,
+                   help="log more (-v: info, -vv: debug, python-can's included); default: warnings only")
     sub = p.add_subparsers(dest="cmd", required=True, metavar="COMMAND")
 
     s = sub.add_parser("sim", help="closed-loop numerical simulation (no CAN)")
@@ -45,6 +49,32 @@ def _parser() -> argparse.ArgumentParser:
 
     cli_hil.add_parsers(sub)
     return p
+
+
+def version() -> str:
+    """The installed distribution's version (pyproject.toml is the one owner)."""
+    from importlib.metadata import PackageNotFoundError
+    from importlib.metadata import version as dist_version
+
+    try:
+        return dist_version("omni-dsc")
+    except PackageNotFoundError:
+        return "unknown (not installed: run `pip install -e .`)"
+
+
+#: loggers quieter than the rest: python-can's socketcand client warns on every TCP read that splits a frame
+#: ("Got incomplete message"), normal on a stream socket and noise on a user's console
+_QUIET_LOGGERS = {"can.interfaces.socketcand.socketcand": logging.ERROR}
+
+
+def setup_logging(verbosity: int = 0) -> None:
+    """stdlib logging for the ``omr`` process (library modules only ever call ``logging.getLogger``)."""
+    level = logging.WARNING if verbosity <= 0 else logging.INFO if verbosity == 1 else logging.DEBUG
+    logging.basicConfig(level=level, format="omr: %(levelname)s: %(name)s: %(message)s", stream=sys.stderr,
+                        force=True)
+    if verbosity < 2:
+        for name, lvl in _QUIET_LOGGERS.items():
+            logging.getLogger(name).setLevel(lvl)
 
 
 def _load(path: Path | None):  # -> Config
@@ -135,6 +165,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     """Entry point of the ``omr`` console script."""
     parser = _parser()
     a = parser.parse_args(argv)  # bad arguments: argparse prints usage and exits 2
+    setup_logging(a.verbose)
     from tools import cli_hil
 
     handlers = {"sim": cmd_sim, "check-config": cmd_check_config, "describe-config": cmd_describe_config,
