@@ -8,7 +8,8 @@ Bus kinds:
   (``omr plant``), as controller and robot would face each other over a real bus;
 * ``socketcan`` — the kernel's CAN (``vcan0`` in HIL, ``can0`` on the robot); plant as its own process.
 
-A third bus on the same channel listens to everything for the CAN log (python-can's BLF/ASC writers).
+A third bus on the same channel listens to everything for the CAN log (drivers/canlog.py: python-can's writers,
+the format by suffix).
 """
 
 from __future__ import annotations
@@ -29,6 +30,7 @@ import numpy as np
 import yaml
 
 from drivers.bus import open_bus
+from drivers.canlog import open_can_log
 from drivers.motor_group import MotorGroup
 from drivers.protocol import frame_bits, get_protocol
 from firmware_py.config import Config, feasibility_problems, to_dict
@@ -133,7 +135,7 @@ def run_hil(cfg: Config, o: HILOptions) -> tuple[dict[str, Any], int]:
         robot_bus = stack.enter_context(open_bus(cfg.bus.interface, channel, **bus_kw))
         log_bus = stack.enter_context(open_bus(cfg.bus.interface, channel, **bus_kw))
         log_path = out / f"can.{o.log_format}"
-        writer = _OneBusLog(can.Logger(str(log_path)))
+        writer = open_can_log(log_path)
         notifier = can.Notifier(log_bus, [writer], timeout=0.05)
         stack.callback(_stop_logging, notifier, writer)
 
@@ -275,25 +277,6 @@ def _wait_ready(group: MotorGroup, timeout: float, proc: subprocess.Popen[bytes]
             group.startup()
             next_startup = time.monotonic() + 1.0
     return False
-
-
-class _OneBusLog(can.Listener):
-    """The CAN log of the one bus of a run: frames go to python-can's writer with ``channel`` cleared.
-
-    python-can's BLF/ASC writers turn a channel *name*'s trailing digits into the channel number
-    (``omr-hil-99999`` → 99999), which overflows BLF's u16 field and kills the listener thread; the log of a
-    single bus needs no channel number, the writer's default (1) is used.
-    """
-
-    def __init__(self, writer: can.Listener) -> None:
-        self.writer = writer
-
-    def on_message_received(self, msg: can.Message) -> None:
-        msg.channel = None  # this listener's own copy of the frame (each bus receives its own)
-        self.writer.on_message_received(msg)
-
-    def stop(self) -> None:
-        self.writer.stop()
 
 
 def _start_hub(port: int) -> tuple[subprocess.Popen[bytes], int]:

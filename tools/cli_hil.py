@@ -7,6 +7,8 @@ import json
 from pathlib import Path
 from typing import Any
 
+from drivers.canlog import LOG_FORMATS
+
 BUSES = ("virtual", "socketcand", "socketcan")
 PROTOCOLS = ("odrive", "dji")
 CLOCKS = ("lockstep", "realtime")
@@ -24,7 +26,8 @@ def add_parsers(sub: Any) -> None:
     h.add_argument("--duration", type=float, default=None, help="run length [s] (default: sim.horizon)")
     h.add_argument("--faults", type=Path, default=None, help="fault-injection scenario (config/faults/*.yaml)")
     h.add_argument("--out", type=Path, default=Path("out/hil"))
-    h.add_argument("--log-format", choices=("blf", "asc"), default="blf", help="CAN log format")
+    h.add_argument("--log-format", choices=LOG_FORMATS, default="blf",
+                   help="CAN log format, python-can's (log: candump -L; mf4 needs the mf4 extra)")
     h.add_argument("--port", type=int, default=None, help="socketcand hub port (default: a free one)")
     h.add_argument("--no-figures", action="store_true")
 
@@ -60,12 +63,23 @@ def _check_faults(path: Path | None) -> None:
         load_faults(path)  # ConfigError → exit 2 before anything starts
 
 
+def _check_log_format(fmt: str) -> None:
+    from drivers.canlog import CanLogError, check_format
+    from tools.cli import UsageError
+
+    try:
+        check_format(fmt)
+    except CanLogError as e:
+        raise UsageError(f"--log-format: {e}") from None
+
+
 def cmd_hil(a: argparse.Namespace) -> int:
     from firmware_py.config import load_config
     from hil.runner import HILOptions, run_hil
     from tools.cli import summary_table
 
     _duration(a.duration)
+    _check_log_format(a.log_format)
     cfg = load_config(a.config)
     _check_faults(a.faults)
     o = HILOptions(controller=a.controller, bus=a.bus, channel=a.channel, protocol=a.protocol, clock=a.clock,
