@@ -5,12 +5,16 @@
 * ``socketcand``: python-can's socketcand client, for a hub on ``host:port`` (controller and plant in separate
   processes); ``channel`` is the interface name on the hub's side.
 
-Other python-can interface names (``slcan``, ``gs_usb``, ``pcan``…) are passed through unchanged.
-Buses are always opened with ``ignore_config=True`` so that a host's ``can.conf`` cannot leak in.
+* any other python-can interface (``pcan``, ``slcan``, ``kvaser``, ``gs_usb``…): :data:`INTERFACES` is python-can's
+  own list of names; a missing driver or library is a :class:`BusOpenError` saying what to install.
+* ``from-can-config`` (:data:`FROM_CAN_CONFIG`): interface, channel, bitrate… from python-can's own configuration
+  (``~/can.conf``, ``/etc/can.conf``, ``CAN_INTERFACE``/``CAN_CHANNEL``/``CAN_BITRATE``/``CAN_CONFIG``), opted into
+  explicitly. Every other bus is opened with ``ignore_config=True``, so a host's can.conf cannot leak in.
 """
 
 from __future__ import annotations
 
+import difflib
 import errno
 import socket
 from pathlib import Path
@@ -26,8 +30,51 @@ _VCAN_SETUP = "sudo modprobe vcan && sudo ip link add dev {ch} type vcan && sudo
 _CAN_SETUP = "sudo ip link set {ch} up type can bitrate 1000000"
 
 
+#: every interface name python-can knows (its BACKENDS table, plug-ins included): the one list of valid names
+INTERFACES: tuple[str, ...] = tuple(sorted(can.interfaces.VALID_INTERFACES))
+#: ``bus.interface`` value that opts in to python-can's own configuration (can.conf, CAN_* environment variables)
+FROM_CAN_CONFIG = "from-can-config"
+#: the values ``bus.interface`` accepts
+BUS_INTERFACES: tuple[str, ...] = (*INTERFACES, FROM_CAN_CONFIG)
+
+_SOCKETCAN_TOO = "; on Linux the adapter is also a SocketCAN device (interface socketcan, channel can0)"
+#: what to install when an interface's driver or library is missing (python-can's docs, "Hardware Interfaces")
+INSTALL_HINTS: dict[str, str] = {
+    "pcan": "install PEAK's PCAN-Basic library (libpcanbasic; `pip install 'python-can[pcan]'` adds uptime for "
+            "epoch timestamps)" + _SOCKETCAN_TOO + " through the kernel's peak_usb driver",
+    "kvaser": "install Kvaser's CANlib (linuxcan driver + libcanlib.so on Linux, CANlib SDK on Windows)"
+              + _SOCKETCAN_TOO + " through the kernel's kvaser_usb driver",
+    "gs_usb": "`pip install 'python-can[gs-usb]'` (gs_usb, pyusb) and libusb" + _SOCKETCAN_TOO
+              + " through the kernel's gs_usb driver (candleLight, CANable with candlelight firmware)",
+    "slcan": "`pip install 'python-can[serial]'` (pyserial); channel is the serial port, e.g. /dev/ttyACM0@115200",
+    "serial": "`pip install 'python-can[serial]'` (pyserial)",
+    "robotell": "`pip install 'python-can[serial]'` (pyserial)",
+    "seeedstudio": "`pip install 'python-can[seeedstudio]'` (pyserial)",
+    "neovi": "`pip install 'python-can[neovi]'` (python-ics) and Intrepid's libicsneo",
+    "cantact": "`pip install 'python-can[cantact]'`",
+    "canalystii": "`pip install 'python-can[canalystii]'`",
+    "nixnet": "NI-XNET (Windows) and `pip install 'python-can[nixnet]'`",
+    "udp_multicast": "`pip install 'python-can[multicast]'` (msgpack)",
+    "vector": "Vector's XL Driver Library (Windows only)",
+    "ixxat": "IXXAT's VCI driver (Windows) or ECI (Linux)",
+    "usb2can": "8devices' usb2can library (Windows)" + _SOCKETCAN_TOO + " through the kernel's usb_8dev driver",
+    "systec": "SYS TEC's USB-CANmodul driver (Windows)",
+    "etas": "ETAS's BOA / ECI (Windows)",
+    "nican": "National Instruments' NI-CAN (Windows)",
+    "iscan": "the isCAN library (Windows)",
+    "neousys": "Neousys' WDT_DIO library (Windows)",
+}
+
+
 class BusOpenError(RuntimeError):
     """The bus could not be opened; the message says why and what to do."""
+
+
+def install_hint(interface: str) -> str:
+    """What to install for ``interface`` (python-can's docs are the reference for every name)."""
+    hint = INSTALL_HINTS.get(interface, "")
+    docs = f"https://python-can.readthedocs.io/en/stable/interfaces/{interface}.html"
+    return f"{hint} (python-can's page: {docs})" if hint else f"see python-can's page {docs}"
 
 
 def _is_virtual_can_name(channel: str) -> bool:
@@ -124,7 +171,8 @@ def open_bus(interface: str, channel: str, bitrate: int | None = None, **kw: Any
     Parameters
     ----------
     interface : str
-        ``socketcan``, ``virtual``, ``socketcand`` or another python-can interface name.
+        ``socketcan``, ``virtual``, ``socketcand``, any other name in :data:`INTERFACES`, or
+        :data:`FROM_CAN_CONFIG` (then python-can's configuration gives interface, channel and the rest).
     channel : str
         ``can0`` / ``vcan0`` (socketcan), any name (virtual: buses on the same name are connected), the
         hub-side interface name (socketcand).
@@ -145,6 +193,10 @@ def open_bus(interface: str, channel: str, bitrate: int | None = None, **kw: Any
     if bitrate is not None and not (isinstance(bitrate, int) and bitrate > 0):
         raise BusOpenError(f"bitrate must be a positive integer [bit/s], got {bitrate!r}")
     kw = dict(kw)
+    if interface == FROM_CAN_CONFIG:
+        resolved = resolve_can_config()  # python-can's config wins; our bitrate only where it names none
+        return open_bus(resolved.pop("interface"), resolved.pop("channel"), resolved.pop("bitrate", bitrate),
+                        **{**resolved, **kw})
     if interface == "socketcan":
         return _open_socketcan(channel, kw)
     if interface == "virtual":
@@ -152,13 +204,49 @@ def open_bus(interface: str, channel: str, bitrate: int | None = None, **kw: Any
     if interface == "socketcand":
         return _open_socketcand(channel, kw)
     if interface not in can.interfaces.VALID_INTERFACES:
+        near = difflib.get_close_matches(interface, INTERFACES, n=1)
         raise BusOpenError(
-            f"unknown CAN interface {interface!r}: use socketcan (robot, vcan0), virtual (in-process) or "
-            "socketcand (hub on TCP)"
+            f"unknown CAN interface {interface!r}" + (f" (did you mean {near[0]!r}?)" if near else "")
+            + f": python-can knows {', '.join(INTERFACES)}; or {FROM_CAN_CONFIG} (python-can's can.conf / CAN_* "
+            "environment variables)"
         )
     if bitrate is not None:
         kw["bitrate"] = bitrate
     try:
         return can.Bus(interface=interface, channel=channel, ignore_config=True, **kw)
-    except (can.CanError, OSError, ImportError, ValueError) as e:
-        raise BusOpenError(f"cannot open {interface} channel {channel!r}: {e}") from e
+    except Exception as e:  # a third-party driver raises anything: OSError, ImportError, NameError (kvaser)…
+        missing = isinstance(e, (can.CanInterfaceNotImplementedError, ImportError, NameError)) or (
+            isinstance(e, OSError) and "librar" in str(e).lower())
+        what = f"the {interface} driver or library is missing: {install_hint(interface)}" if missing else \
+            f"check the adapter is plugged in and the channel name; {install_hint(interface)}"
+        raise BusOpenError(f"cannot open {interface} channel {channel!r} ({type(e).__name__}: {e}): {what}") from e
+
+
+def resolve_can_config(context: str | None = None) -> dict[str, Any]:
+    """python-can's own configuration of the bus (``can.util.load_config``), for ``bus.interface: from-can-config``.
+
+    Sources, first wins: ``CAN_INTERFACE``, ``CAN_CHANNEL``, ``CAN_BITRATE``, ``CAN_CONFIG`` (JSON) environment
+    variables, then the ``[default]`` section (or ``context``) of ``~/can.conf``, ``/etc/can.conf``, ``~/.can``,
+    ``~/.canrc``.
+
+    Raises
+    ------
+    BusOpenError
+        The configuration names no interface, or one python-can does not know.
+    """
+    files = ", ".join(can.util.CONFIG_FILES)
+    try:
+        return dict(can.util.load_config(context=context))
+    except can.CanInterfaceNotImplementedError as e:
+        named = (can.rc.get("interface") or can.util.load_environment_config(context).get("interface")
+                 or can.util.load_environment_config().get("interface")
+                 or can.util.load_file_config(section=context or "default").get("interface"))
+        if not named:
+            raise BusOpenError(
+                f"bus.interface is {FROM_CAN_CONFIG}, but python-can's configuration names no interface: set "
+                f"CAN_INTERFACE and CAN_CHANNEL, or write a [default] section (interface = …, channel = …) to one "
+                f"of {files}") from e
+        raise BusOpenError(f"bus.interface is {FROM_CAN_CONFIG}, but python-can's configuration names interface "
+                           f"{named!r}, which python-can does not know: use one of {', '.join(INTERFACES)}") from e
+    except (ValueError, TypeError) as e:  # CAN_CONFIG not JSON, a bad port…
+        raise BusOpenError(f"bus.interface is {FROM_CAN_CONFIG}, but python-can's configuration is invalid: {e}") from e

@@ -14,6 +14,7 @@ from dataclasses import dataclass, field, fields, is_dataclass
 from pathlib import Path
 from typing import Any
 
+from drivers.bus import BUS_INTERFACES
 from firmware_py.model import RobotParams
 from firmware_py.safety import SafetyConfig, safety_problems
 from firmware_py.schema import ConfigError, Vec3, param, parse_section, read_yaml_mapping, section
@@ -250,10 +251,14 @@ class MotorsConfig:
 class BusConfig:
     """The CAN bus (python-can interface)."""
 
-    interface: str = param("virtual", "python-can interface", choices=("virtual", "socketcan", "socketcand"))
-    channel: str = param("vcan0", "interface channel (can0 on the robot; vcan0 or a virtual bus name in HIL)")
-    bitrate: int = param(1_000_000, "nominal bit rate (bus-load figures; the kernel sets the real one)", "bit/s",
-                         gt=0)
+    interface: str = param("virtual", "python-can interface (any of python-can's names: socketcan on the robot, "
+                           "virtual/socketcand in HIL, pcan, slcan, kvaser, gs_usb…), or from-can-config: interface, "
+                           "channel and bitrate from python-can's own configuration (~/can.conf, CAN_INTERFACE, "
+                           "CAN_CHANNEL)", choices=BUS_INTERFACES)
+    channel: str = param("vcan0", "interface channel (can0 on the robot; vcan0 or a virtual bus name in HIL; "
+                         "PCAN_USBBUS1 for pcan, /dev/ttyACM0 for slcan…)")
+    bitrate: int = param(1_000_000, "bit rate: set on the adapter by interfaces that own it (pcan, kvaser, slcan…); "
+                         "socketcan: the link's (ip link), used for bus-load figures", "bit/s", gt=0)
     host: str = param("127.0.0.1", "socketcand hub address (loopback only)")
     port: int = param(29536, "socketcand hub TCP port (0: pick a free one)", "", ge=0, le=65535)
 

@@ -132,8 +132,8 @@ def run_hil(cfg: Config, o: HILOptions) -> tuple[dict[str, Any], int]:
         lockstep_in_process = in_process and cfg.loop.clock == "lockstep"
         if lockstep_in_process:
             bus_kw["preserve_timestamps"] = True  # frames carry the simulated time (the emulator stamps it)
-        robot_bus = stack.enter_context(open_bus(cfg.bus.interface, channel, **bus_kw))
-        log_bus = stack.enter_context(open_bus(cfg.bus.interface, channel, **bus_kw))
+        robot_bus = stack.enter_context(open_bus(cfg.bus.interface, channel, cfg.bus.bitrate, **bus_kw))
+        log_bus = stack.enter_context(open_bus(cfg.bus.interface, channel, cfg.bus.bitrate, **bus_kw))
         log_path = out / f"can.{o.log_format}"
         writer = open_can_log(log_path)
         notifier = can.Notifier(log_bus, [writer], timeout=0.05)

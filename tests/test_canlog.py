@@ -60,7 +60,7 @@ def test_every_format_round_trips_the_frames(fmt: str, tmp_path: Path) -> None:
 
 
 def test_unknown_format_and_missing_file_are_clear_errors(tmp_path: Path) -> None:
-    with pytest.raises(CanLogError, match="unknown CAN log format 'pcap'.*asc, blf"):
+    with pytest.raises(CanLogError, match=r"unknown CAN log format 'pcap'.*asc, blf"):
         check_format("pcap")
     with pytest.raises(CanLogError, match="unknown CAN log format 'txt'"):
         open_can_log(tmp_path / "can.txt")
