@@ -271,3 +271,83 @@ def describe(cls: type) -> str:
             f"| `{p}` | {_type_name(tp)} | {m.get('unit', '')} | {d} | {', '.join(allowed)} | {m.get('doc', '')} |"
         )
     return "\n".join(rows)
+
+
+#: JSON Schema dialect of :func:`json_schema` (draft-07: what yaml-language-server and most editors support best)
+JSON_SCHEMA_DIALECT = "http://json-schema.org/draft-07/schema#"
+
+
+def _json_default(v: Any) -> Any:
+    return [_json_default(x) for x in v] if isinstance(v, tuple) else v
+
+
+def _json_bounds(meta: dict[str, Any]) -> dict[str, Any]:
+    out: dict[str, Any] = {}
+    for key, word in (("gt", "exclusiveMinimum"), ("ge", "minimum"), ("lt", "exclusiveMaximum"), ("le", "maximum")):
+        if meta.get(key) is not None:
+            out[word] = meta[key]
+    return out
+
+
+def _json_type(tp: Any, meta: dict[str, Any]) -> dict[str, Any]:
+    """JSON Schema of one declared leaf type, with the declaration's bounds and choices."""
+    if _is_vec3(tp):
+        num = {"type": "number", **_json_bounds(meta)}
+        return {"anyOf": [{"type": "array", "items": num, "minItems": 3, "maxItems": 3}, num]}
+    if tp is float:
+        return {"type": "number", **_json_bounds(meta)}
+    if tp is int:
+        return {"type": "integer", **_json_bounds(meta)}
+    if tp is bool:
+        return {"type": "boolean"}
+    if tp is str:
+        return {"type": "string", **({"enum": list(meta["choices"])} if meta.get("choices") else {})}
+    origin = typing.get_origin(tp)
+    if origin is tuple:
+        return {"type": "array", "items": _json_type(typing.get_args(tp)[0], meta)}
+    if isinstance(tp, types.UnionType) or origin is typing.Union:
+        inner = [a for a in typing.get_args(tp) if a is not type(None)]
+        return {"anyOf": [*(_json_type(a, meta) for a in inner), {"type": "null"}]}
+    raise AssertionError(f"schema type not supported in JSON Schema: {tp!r}")
+
+
+def _json_section(cls: type, doc: str) -> dict[str, Any]:
+    hints = typing.get_type_hints(cls)
+    props: dict[str, Any] = {}
+    required = []
+    for f in dataclasses.fields(cls):
+        m = dict(f.metadata)
+        if m.get("internal"):
+            continue
+        tp = hints[f.name]
+        if dataclasses.is_dataclass(tp):
+            sub = _json_section(tp, m.get("doc", ""))  # type: ignore[arg-type]
+            sub["type"] = ["object", "null"]  # an empty section (``robot:``) is YAML null: its defaults
+            props[f.name] = sub
+            continue
+        desc = m.get("doc", "")
+        if m.get("unit"):
+            desc = f"{desc} [{m['unit']}]"
+        prop = {"description": desc, **_json_type(tp, m)}
+        if f.default is not dataclasses.MISSING:
+            prop["default"] = _json_default(f.default)
+        elif f.default_factory is not dataclasses.MISSING:
+            prop["default"] = _json_default(f.default_factory())
+        else:
+            required.append(f.name)
+        props[f.name] = prop
+    out: dict[str, Any] = {"type": "object", "description": doc or (cls.__doc__ or "").strip(),
+                           "properties": props, "additionalProperties": False}
+    if required:
+        out["required"] = required
+    return out
+
+
+def json_schema(cls: type, title: str = "") -> dict[str, Any]:
+    """A JSON Schema (draft-07) of a config file, generated from the declarations: types, units (in the
+    descriptions), bounds, choices (``enum``), defaults; unknown keys are errors (``additionalProperties``).
+
+    Cross-field conditions (feasibility, CONTROL.md §3) and a section's own ``__post_init__`` checks are not
+    expressible here: ``omr check-config`` remains the full validation.
+    """
+    return {"$schema": JSON_SCHEMA_DIALECT, "title": title or cls.__name__, **_json_section(cls, "")}

@@ -37,8 +37,9 @@ def _parser() -> argparse.ArgumentParser:
     c = sub.add_parser("check-config", help="validate a config file; exit 0 or 2")
     c.add_argument("file", type=Path)
 
-    d = sub.add_parser("describe-config", help="print the configuration reference (Markdown)")
-    d.set_defaults()
+    d = sub.add_parser("describe-config", help="print the configuration reference (Markdown), or its JSON Schema")
+    d.add_argument("--json-schema", action="store_true",
+                   help="print a JSON Schema of config files instead (for editors: yaml-language-server)")
 
     pl = sub.add_parser("plot", help="redraw the figures of a run folder from its trace.csv files")
     pl.add_argument("dir", type=Path, help="DIR/<controller>/trace.csv (as written by omr sim), or one run folder")
@@ -155,8 +156,13 @@ def cmd_plot(a: argparse.Namespace) -> int:
 
 def cmd_describe_config(a: argparse.Namespace) -> int:
     from firmware_py.config import Config
-    from firmware_py.schema import describe
+    from firmware_py.schema import describe, json_schema
 
+    if a.json_schema:
+        import json
+
+        print(json.dumps(json_schema(Config, "omni-dsc configuration"), indent=2, ensure_ascii=False))
+        return 0
     print(describe(Config))
     return 0
 
