@@ -280,3 +280,18 @@ class DJIProtocol(MotorProtocol):
 
     def cycle_frames(self) -> tuple[tuple[int, ...], tuple[int, ...]]:
         return (8,) * len(self._tx), (8,) * self.n_wheels
+
+    def decode_command(self, msg: can.Message, out_motor_Nm: list[float]) -> int:
+        """A 0x200 / 0x1FF current command: the slot of every configured ESC it carries, in motor N·m."""
+        if msg.is_extended_id or msg.is_remote_frame or msg.is_error_frame or msg.is_fd:
+            return REJECT_FRAME_TYPE
+        arb = msg.arbitration_id
+        wheels = [(i, w) for i, w in enumerate(self._wheels) if command_id(w.node_id) == arb]
+        if not wheels:
+            return REJECT_UNKNOWN_ID
+        if msg.dlc != 8 or len(msg.data) != 8:
+            return REJECT_DLC
+        raw = _COMMAND.unpack_from(msg.data)
+        for i, w in wheels:
+            out_motor_Nm[i] = raw[command_slot(w.node_id)] * self._A_per_raw * self._torque_constant[i]
+        return len(wheels)

@@ -162,6 +162,19 @@ class MotorGroup:
             fb.rx_time[i] = self._clock()
         return i
 
+    def handle_command(self, msg: can.Message, tau_wheel: np.ndarray) -> int:
+        """Decode a torque command frame (offline, e.g. a CAN log) into wheel torques [N·m], in place.
+
+        The inverse of :meth:`send_torques` through the same wheel configs; wheels the frame does not carry keep
+        their value. Returns the number of wheels written, or a negative reject code.
+        """
+        tm = self._tau_motor
+        n = self.protocol.decode_command(msg, tm)
+        if n > 0:
+            for i in range(len(tm)):
+                tau_wheel[i] = tm[i] * self._torque_scale[i]
+        return n
+
     def poll(self, timeout: float | None) -> int | None:
         """Read and decode at most one frame; None if none arrived within ``timeout`` [s]."""
         msg = self.bus.recv(timeout)

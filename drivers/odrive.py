@@ -351,3 +351,19 @@ class ODriveProtocol(MotorProtocol):
     def wheel_ready(self, fb: WheelFeedback, i: int) -> bool:
         """The last heartbeat says CLOSED_LOOP_CONTROL with no axis error."""
         return bool(fb.axis_state[i] == _CLOSED_LOOP and fb.axis_error[i] == 0)
+
+    def decode_command(self, msg: can.Message, out_motor_Nm: list[float]) -> int:
+        """Set_Input_Torque (0x00E, float32 N·m) of a configured axis."""
+        if msg.is_extended_id or msg.is_remote_frame or msg.is_error_frame or msg.is_fd:
+            return REJECT_FRAME_TYPE
+        index = {arbitration_id(w.node_id, SET_INPUT_TORQUE): i for i, w in enumerate(self._wheels)}
+        i = index.get(msg.arbitration_id)
+        if i is None:
+            return REJECT_UNKNOWN_ID
+        if msg.dlc != FRAME_LENGTH[SET_INPUT_TORQUE] or len(msg.data) != msg.dlc:
+            return REJECT_DLC
+        t = decode_input_torque(msg.data)
+        if not math.isfinite(t):
+            return REJECT_VALUE
+        out_motor_Nm[i] = t
+        return 1

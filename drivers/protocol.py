@@ -181,6 +181,15 @@ class MotorProtocol(ABC):
         """True if wheel ``i`` reports that it applies torque commands (default: it has sent feedback)."""
         return bool(fb.motion_count[i] > 0)
 
+    def decode_command(self, msg: can.Message, out_motor_Nm: list[float]) -> int:
+        """Read a torque command frame as the drives would (offline: ``omr replay`` of a CAN log).
+
+        Writes the commanded motor torque [N·m] of every configured wheel the frame carries into
+        ``out_motor_Nm`` (wheel order) and returns how many it wrote, or a negative ``REJECT_*`` code for a frame
+        that is not one of this protocol's torque commands. Default: no command decoding (REJECT_UNKNOWN_ID).
+        """
+        return REJECT_UNKNOWN_ID
+
     def can_filters(self) -> list[dict[str, int | bool]]:
         """python-can filter list matching exactly :meth:`feedback_ids` (standard frames)."""
         return [{"can_id": i, "can_mask": 0x7FF, "extended": False} for i in self.feedback_ids()]

@@ -46,9 +46,10 @@ def _parser() -> argparse.ArgumentParser:
     pl.add_argument("--config", type=Path, default=None,
                     help="bounds from this config (default: bounds.json beside each trace, else embedded paper)")
 
-    from tools import cli_hil
+    from tools import cli_hil, cli_replay
 
     cli_hil.add_parsers(sub)
+    cli_replay.add_parsers(sub)
     return p
 
 
@@ -172,10 +173,10 @@ def main(argv: Sequence[str] | None = None) -> int:
     parser = _parser()
     a = parser.parse_args(argv)  # bad arguments: argparse prints usage and exits 2
     setup_logging(a.verbose)
-    from tools import cli_hil
+    from tools import cli_hil, cli_replay
 
     handlers = {"sim": cmd_sim, "check-config": cmd_check_config, "describe-config": cmd_describe_config,
-                "plot": cmd_plot, **cli_hil.HANDLERS}
+                "plot": cmd_plot, **cli_hil.HANDLERS, **cli_replay.HANDLERS}
     try:
         return handlers[a.cmd](a)
     except ConfigError as e:

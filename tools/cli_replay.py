@@ -1,0 +1,49 @@
+"""``omr replay LOG``: decode a CAN log offline into wheel states and the estimator's output, and draw them."""
+
+from __future__ import annotations
+
+import argparse
+from pathlib import Path
+from typing import Any
+
+
+def add_parsers(sub: Any) -> None:
+    """Register ``omr replay`` on the ``omr`` parser."""
+    from drivers.canlog import LOG_FORMATS
+
+    r = sub.add_parser("replay", help="decode a CAN log (BLF, ASC, candump .log, …) into wheel states and the "
+                                      "estimator's output")
+    r.add_argument("log", type=Path, help=f"CAN log ({', '.join(LOG_FORMATS)}: python-can's formats, by suffix)")
+    r.add_argument("--config", type=Path, default=None,
+                   help="the run's config: motors (protocol, node ids, gears), estimator, sim.Ts, loop.clock "
+                        "(default: the embedded default)")
+    r.add_argument("--out", type=Path, default=None, help="output folder (default: out/replay/<log name>)")
+    r.add_argument("--no-figures", action="store_true")
+
+
+def cmd_replay(a: argparse.Namespace) -> int:
+    from drivers.canlog import CanLogError
+    from firmware_py.config import load_config
+    from tools.cli import UsageError
+    from tools.replay import ReplayError, replay
+
+    cfg = load_config(a.config)
+    out = a.out if a.out is not None else Path("out/replay") / a.log.stem
+    try:
+        res = replay(cfg, a.log, out, figures=not a.no_figures)
+    except (CanLogError, ReplayError) as e:
+        raise UsageError(str(e)) from None
+    s = res.summary
+    fr = s["frames"]
+    print(f"{a.log}: {fr['frames']} frames: {fr['commands']} torque commands, {fr['feedback']} feedback, "
+          f"{fr['status']} status" + (f", not decoded: {s['rejected']}" if s["rejected"] else ""))
+    rate = f"{s['rate_hz']:.0f} Hz" if s["rate_hz"] else "-"
+    print(f"{s['cycles']} control cycles over {s['duration_s']:.3f} s ({rate}), {s['protocol']} nodes {s['node_ids']}")
+    print("max |estimate|/bound: x1 " + ", ".join(f"{v:.2f}" for v in s["max_estimate_ratio"]["x1"])
+          + "; x2 " + ", ".join(f"{v:.2f}" for v in s["max_estimate_ratio"]["x2"])
+          + "; max |τ| " + ", ".join(f"{v:.3f}" for v in s["max_abs_torque"]) + " N·m")
+    print(f"results: {out}/replay.csv, replay.json" + ("" if a.no_figures else ", wheels.png, estimate.png, xy.png"))
+    return 0
+
+
+HANDLERS: dict[str, Any] = {"replay": cmd_replay}
