@@ -115,13 +115,29 @@ class LemniscateConfig:
 
 
 @dataclass(frozen=True)
+class WaypointsConfig:
+    """Waypoints from a CSV file (t, x, y, θ per line), interpolated; firmware_py/waypoints.py."""
+
+    file: str = param("", "CSV of t [s], x [m], y [m], theta [rad], one waypoint per line (header optional); a "
+                      "relative path is relative to the config file")
+    interpolation: str = param("pchip", "pchip: C1 shape-preserving cubic (Fritsch–Carlson), ẋ1d continuous, zero "
+                               "at both ends; linear: ẋ1d = the segment's slope (steps at the waypoints)",
+                               choices=("pchip", "linear"))
+
+
+@dataclass(frozen=True)
 class ReferenceConfig:
     """Desired trajectory x1d(t); `kind` names which of the sub-sections is used."""
 
-    kind: str = param("sinusoid", "trajectory type", choices=("sinusoid", "circle", "lemniscate"))
+    kind: str = param("sinusoid", "trajectory type", choices=("sinusoid", "circle", "lemniscate", "waypoints"))
     sinusoid: SinusoidConfig = section(SinusoidConfig)
     circle: CircleConfig = section(CircleConfig)
     lemniscate: LemniscateConfig = section(LemniscateConfig)
+    waypoints: WaypointsConfig = section(WaypointsConfig)
+
+    def __post_init__(self) -> None:
+        if self.kind == "waypoints" and not self.waypoints.file:
+            raise ValueError("reference.waypoints.file: required when reference.kind is waypoints")
 
 
 @dataclass(frozen=True)
@@ -335,6 +351,7 @@ def _feasibility(cfg: Config) -> list[str]:
     ref = make_reference(cfg.reference)
     A0, A1 = ref.bounds()
     c, d = cfg.constraints, cfg.dsc
+    problems += ref.problems(c.kc1, c.kc2)  # a reference's own per-point checks (waypoint file lines)
     for i, ax in enumerate(("x", "y", "theta")):
         if c.kc1[i] <= A0[i]:
             problems.append(
@@ -418,10 +435,25 @@ def parse_config(data: Any, source: str = "<mapping>") -> Config:
     if problems or cfg is None:
         raise ConfigError(problems or ["the top level: invalid configuration"])
     cfg = _replace_source(cfg, source)
+    cfg = _resolve_files(cfg, source)
     problems = _feasibility(cfg)
     if problems:
         raise ConfigError(problems)
     return cfg
+
+
+def _resolve_files(cfg: Config, source: str) -> Config:
+    """Files named in the config, relative to the config file's folder (absolute afterwards)."""
+    from dataclasses import replace
+
+    wp = cfg.reference.waypoints
+    if not wp.file:
+        return cfg
+    src = Path(source)
+    base = src.parent if src.is_file() else Path.cwd()
+    f = Path(wp.file).expanduser()
+    f = f if f.is_absolute() else (base / f).resolve()
+    return replace(cfg, reference=replace(cfg.reference, waypoints=replace(wp, file=str(f))))
 
 
 def _replace_source(cfg: Config, source: str) -> Config:

@@ -11,7 +11,7 @@ from abc import ABC, abstractmethod
 
 import numpy as np
 
-from firmware_py.config import CircleConfig, LemniscateConfig, ReferenceConfig, SinusoidConfig
+from firmware_py.config import CircleConfig, LemniscateConfig, ReferenceConfig, SinusoidConfig, WaypointsConfig
 
 Triple = tuple[float, float, float]
 
@@ -26,6 +26,11 @@ class Reference(ABC):
     @abstractmethod
     def bounds(self) -> tuple[Triple, Triple]:
         """Return (A0, A1): bounds on |x1d| and |ẋ1d| over all t."""
+
+    def problems(self, kc1: Triple, kc2: Triple) -> list[str]:
+        """Where this reference breaks |x1d| < kc1, |ẋ1d| < kc2 in terms a user can fix (default: the bounds
+        check of the config covers it)."""
+        return []
 
     def evaluate_into(self, t: float, x1d: np.ndarray, x1d_dot: np.ndarray) -> None:
         """Write x1d(t), ẋ1d(t) into preallocated arrays."""
@@ -110,8 +115,27 @@ class Lemniscate(Reference, _Heading):
         return (abs(self.cx) + a, abs(self.cy) + 0.5 * a, self.ha), (a * w, a * w, self.ha * self.hw)
 
 
+class Waypoints(Reference):
+    """Through the waypoints of a CSV file (t, x, y, θ), PCHIP or linear (firmware_py/waypoints.py)."""
+
+    def __init__(self, c: WaypointsConfig) -> None:
+        from firmware_py.waypoints import WaypointPath
+
+        self.path = WaypointPath(c.file, c.interpolation)
+
+    def evaluate(self, t: float) -> tuple[Triple, Triple]:
+        return self.path.evaluate(t)
+
+    def bounds(self) -> tuple[Triple, Triple]:
+        return self.path.bounds()
+
+    def problems(self, kc1: Triple, kc2: Triple) -> list[str]:
+        return self.path.problems(kc1, kc2)
+
+
 #: name → class; adding a trajectory is one class and one line.
-REFERENCES: dict[str, type[Reference]] = {"sinusoid": Sinusoid, "circle": Circle, "lemniscate": Lemniscate}
+REFERENCES: dict[str, type[Reference]] = {"sinusoid": Sinusoid, "circle": Circle, "lemniscate": Lemniscate,
+                                          "waypoints": Waypoints}
 
 
 def make_reference(c: ReferenceConfig) -> Reference:
