@@ -292,6 +292,8 @@ class DJIProtocol(MotorProtocol):
         if msg.dlc != 8 or len(msg.data) != 8:
             return REJECT_DLC
         raw = _COMMAND.unpack_from(msg.data)
+        mask = 0
         for i, w in wheels:
             out_motor_Nm[i] = raw[command_slot(w.node_id)] * self._A_per_raw * self._torque_constant[i]
-        return len(wheels)
+            mask |= 1 << i
+        return mask

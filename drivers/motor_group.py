@@ -166,7 +166,7 @@ class MotorGroup:
         """Decode a torque command frame (offline, e.g. a CAN log) into wheel torques [N·m], in place.
 
         The inverse of :meth:`send_torques` through the same wheel configs; wheels the frame does not carry keep
-        their value. Returns the number of wheels written, or a negative reject code.
+        their value. Returns the bit mask of the wheels written (bit i: wheel i), or a negative reject code.
         """
         tm = self._tau_motor
         n = self.protocol.decode_command(msg, tm)

@@ -366,4 +366,4 @@ class ODriveProtocol(MotorProtocol):
         if not math.isfinite(t):
             return REJECT_VALUE
         out_motor_Nm[i] = t
-        return 1
+        return 1 << i

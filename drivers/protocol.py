@@ -185,8 +185,9 @@ class MotorProtocol(ABC):
         """Read a torque command frame as the drives would (offline: ``omr replay`` of a CAN log).
 
         Writes the commanded motor torque [N·m] of every configured wheel the frame carries into
-        ``out_motor_Nm`` (wheel order) and returns how many it wrote, or a negative ``REJECT_*`` code for a frame
-        that is not one of this protocol's torque commands. Default: no command decoding (REJECT_UNKNOWN_ID).
+        ``out_motor_Nm`` (wheel order) and returns the bit mask of the wheels it wrote (bit i: wheel i; > 0), or a
+        negative ``REJECT_*`` code for a frame that is not one of this protocol's torque commands. Default: no
+        command decoding (REJECT_UNKNOWN_ID).
         """
         return REJECT_UNKNOWN_ID
 

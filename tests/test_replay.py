@@ -120,10 +120,12 @@ def test_decode_command_inverts_send_torques(protocol: str) -> None:
         out = np.zeros(3)
         n = 0
         while (msg := rx.recv(0.5)) is not None:
-            n += g_rx.handle_command(msg, out)
-            if n >= 3:
+            mask = g_rx.handle_command(msg, out)
+            assert mask > 0
+            n |= mask
+            if n == 0b111:
                 break
-    assert n == 3
+    assert n == 0b111  # every wheel's command decoded (ODrive: one frame each; DJI: one frame for all three)
     # ODrive: float32; DJI: int16 current, 0.37 mN·m per step at the wheel (see above)
     np.testing.assert_allclose(out, tau, atol=1e-7 if protocol == "odrive" else 0.5 * 20 / 16384 * 0.3 + 1e-9)
     # a frame that is not one of the protocol's torque commands is rejected, nothing written

@@ -5,8 +5,11 @@ Nothing here decodes a frame itself: the frames go through the robot's own :clas
 gear/direction conversion) into the robot's own estimator (the loop's Kalman filters and odometry), cycle by
 cycle as the loop ran them:
 
-* a control cycle starts at a torque command frame at least Ts/2 after the previous cycle's first one (the loop
-  sends a cycle's commands back to back: ODrive one frame per axis, DJI one frame for up to four ESCs);
+* a control cycle starts at a torque command frame, later than the current cycle's, for a wheel that the current
+  cycle has already commanded (the loop sends one command per wheel per cycle: ODrive one frame per axis, DJI one
+  frame for up to four ESCs), so no period is assumed: a log with wall-clock timestamps of a slow machine replays
+  cycle for cycle too; the start-up's and the safe stop's zero-torque frames are cycles of their own where their
+  time differs from the loop's (on wall-clock logs);
 * before it, the estimator fuses the feedback received since the previous cycle, with the wheel torques in
   force (the previous cycle's commands) — exactly the loop's collect → estimate → control → send order;
 * time is the log's, from the first torque command (t = 0, the loop's first cycle); in a lockstep HIL log that is
@@ -65,7 +68,6 @@ def replay_frames(cfg: Config, frames: Iterable[can.Message], source: str = "<fr
         protocol.speed_aided_unwrap = cfg.loop.clock == "realtime"  # only in realtime
     est = make_estimator(cfg)
     est.reset(cfg.initial.x1, cfg.initial.x2)
-    Ts = cfg.sim.Ts
     realtime = cfg.loop.clock == "realtime"
     now = [math.nan]
     with open_bus("virtual", f"omr-replay-{uuid.uuid4().hex[:8]}-v") as bus:  # decoding only: nothing is sent
@@ -80,24 +82,30 @@ def replay_frames(cfg: Config, frames: Iterable[can.Message], source: str = "<fr
         counts = {"frames": 0, "feedback": 0, "status": 0, "commands": 0}
         rejects = [0] * len(REJECT_REASONS)
         t0 = math.nan
-        cycle_start = -math.inf
+        commanded = 0  # wheels commanded in the current cycle (bit mask)
+        cycle_ts = -math.inf  # the log time of the current cycle
         fb.fresh.fill(False)
         for msg in frames:
             counts["frames"] += 1
             ts = float(msg.timestamp)
             now[0] = ts
-            k = group.handle_command(msg, tau_frame)
-            if k > 0:
+            mask = group.handle_command(msg, tau_frame)
+            if mask > 0:
                 counts["commands"] += 1
-                # a new control cycle: its first command frame, once every wheel has reported (before that:
-                # the start-up's frames, which the loop does not estimate on either)
-                if ts - cycle_start >= 0.5 * Ts and fb.motion_count.min() > 0:
+                # a wheel commanded again, later: the next cycle (frames of one instant belong together: a
+                # lockstep log stamps the start-up's frames and the first cycle's, or the last cycle's and the stop's,
+                # with the same simulated time)
+                new_cycle = bool(mask & commanded) and ts > cycle_ts
+                commanded = mask if new_cycle else commanded | mask
+                # a new control cycle, once every wheel has reported (before that: the start-up's frames, which
+                # the loop does not estimate on either)
+                if (new_cycle or not rows) and fb.motion_count.min() > 0:
                     if rows:
                         rows[-1][7 : 7 + n] = tau_cycle  # the previous cycle's commands, now complete
                         tau_in_force[:] = tau_cycle
                     else:
                         t0 = ts
-                    cycle_start = ts
+                    cycle_ts = ts
                     t = ts - t0
                     fresh = fb.fresh.copy()
                     if realtime:  # carry each angle forward to the cycle's time by its own age (loop.py)
