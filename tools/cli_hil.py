@@ -30,6 +30,8 @@ def add_parsers(sub: Any) -> None:
                    help="CAN log format, python-can's (log: candump -L; mf4 needs the mf4 extra)")
     h.add_argument("--port", type=int, default=None, help="socketcand hub port (default: a free one)")
     h.add_argument("--no-figures", action="store_true")
+    h.add_argument("--mcap", action="store_true",
+                   help="also write run.mcap: trace and CAN frames in one file for Foxglove (the mcap extra)")
 
     p = sub.add_parser("plant", help="the plant simulator alone, answering on the bus as the motor drivers")
     p.add_argument("--config", type=Path, required=True)
@@ -73,6 +75,26 @@ def _check_log_format(fmt: str) -> None:
         raise UsageError(f"--log-format: {e}") from None
 
 
+def _check_mcap() -> None:
+    from tools.cli import UsageError
+    from tools.mcapfile import McapMissingError, check_available
+
+    try:
+        check_available()
+    except McapMissingError as e:
+        raise UsageError(str(e)) from None
+
+
+def _write_mcap(cfg: Any, o: Any) -> None:
+    from hil.runner import effective_config
+    from tools.mcapfile import write_run_mcap
+
+    folder = o.out / o.controller
+    n = write_run_mcap(folder / "run.mcap", effective_config(cfg, o), folder / f"can.{o.log_format}",
+                       folder / "trace.csv")
+    print(f"mcap: {folder}/run.mcap (" + ", ".join(f"{k} {v}" for k, v in n.items()) + " messages)")
+
+
 def cmd_hil(a: argparse.Namespace) -> int:
     from firmware_py.config import load_config
     from hil.runner import HILOptions, run_hil
@@ -80,12 +102,16 @@ def cmd_hil(a: argparse.Namespace) -> int:
 
     _duration(a.duration)
     _check_log_format(a.log_format)
+    if a.mcap:
+        _check_mcap()
     cfg = load_config(a.config)
     _check_faults(a.faults)
     o = HILOptions(controller=a.controller, bus=a.bus, channel=a.channel, protocol=a.protocol, clock=a.clock,
                    duration=a.duration, faults=a.faults, out=a.out, figures=not a.no_figures,
                    log_format=a.log_format, port=a.port)
     m, rc = run_hil(cfg, o)
+    if a.mcap:
+        _write_mcap(cfg, o)
     print(summary_table([m]))
     lp, cn, es, sf = m["loop"], m["can"], m["estimator"], m["safety"]
     print(f"loop: {lp['clock']} {lp['rate_hz']:.0f} Hz, {lp['deadline_misses']} deadline misses, "

@@ -19,6 +19,8 @@ def add_parsers(sub: Any) -> None:
                         "(default: the embedded default)")
     r.add_argument("--out", type=Path, default=None, help="output folder (default: out/replay/<log name>)")
     r.add_argument("--no-figures", action="store_true")
+    r.add_argument("--mcap", action="store_true",
+                   help="also write replay.mcap: the replay's rows and the log's frames (the mcap extra)")
 
 
 def cmd_replay(a: argparse.Namespace) -> int:
@@ -27,10 +29,21 @@ def cmd_replay(a: argparse.Namespace) -> int:
     from tools.cli import UsageError
     from tools.replay import ReplayError, replay
 
+    if a.mcap:
+        from tools.cli_hil import _check_mcap
+
+        _check_mcap()
     cfg = load_config(a.config)
     out = a.out if a.out is not None else Path("out/replay") / a.log.stem
     try:
         res = replay(cfg, a.log, out, figures=not a.no_figures)
+        if a.mcap:
+            from drivers.canlog import read_can_log
+            from tools.mcapfile import write_mcap
+            from tools.replay import COLUMNS
+
+            write_mcap(out / "replay.mcap", list(read_can_log(a.log)), "/omr/replay", COLUMNS, res.table,
+                       res.summary["t0_log_s"], name="omni_dsc.Replay")
     except (CanLogError, ReplayError) as e:
         raise UsageError(str(e)) from None
     s = res.summary
@@ -42,7 +55,8 @@ def cmd_replay(a: argparse.Namespace) -> int:
     print("max |estimate|/bound: x1 " + ", ".join(f"{v:.2f}" for v in s["max_estimate_ratio"]["x1"])
           + "; x2 " + ", ".join(f"{v:.2f}" for v in s["max_estimate_ratio"]["x2"])
           + "; max |τ| " + ", ".join(f"{v:.3f}" for v in s["max_abs_torque"]) + " N·m")
-    print(f"results: {out}/replay.csv, replay.json" + ("" if a.no_figures else ", wheels.png, estimate.png, xy.png"))
+    print(f"results: {out}/replay.csv, replay.json" + ("" if a.no_figures else ", wheels.png, estimate.png, xy.png")
+          + (", replay.mcap" if a.mcap else ""))
     return 0
 
 

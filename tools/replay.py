@@ -58,8 +58,13 @@ class ReplayResult:
     summary: dict[str, Any] = field(default_factory=dict)
 
 
-def replay_frames(cfg: Config, frames: Iterable[can.Message], source: str = "<frames>") -> ReplayResult:
-    """Decode ``frames`` (file order) with ``cfg``'s motors and estimator, one row per control cycle."""
+def replay_frames(cfg: Config, frames: Iterable[can.Message], source: str = "<frames>",
+                  estimate: bool = True) -> ReplayResult:
+    """Decode ``frames`` (file order) with ``cfg``'s motors and estimator, one row per control cycle.
+
+    ``estimate=False``: the wheel states and cycles only (the est_* columns stay at the initial state), e.g. to
+    find where the loop started in the log (``summary["t0_log_s"]``).
+    """
     from hil.plant_sim import wheel_configs  # the motors: section → WheelConfig (moving to the runtime)
     from hil.runner import make_estimator  # the estimator the loop uses, from the same config
 
@@ -108,7 +113,9 @@ def replay_frames(cfg: Config, frames: Iterable[can.Message], source: str = "<fr
                     cycle_ts = ts
                     t = ts - t0
                     fresh = fb.fresh.copy()
-                    if realtime:  # carry each angle forward to the cycle's time by its own age (loop.py)
+                    if not estimate:
+                        pass
+                    elif realtime:  # carry each angle forward to the cycle's time by its own age (loop.py)
                         for i in range(n):
                             age = ts - fb.stamp[i]
                             angle_now[i] = fb.angle[i] + fb.speed[i] * age if 0.0 <= age < 0.05 else fb.angle[i]
@@ -137,6 +144,7 @@ def replay_frames(cfg: Config, frames: Iterable[can.Message], source: str = "<fr
             f"decoded as feedback, {sum(rejects)} not this config's): check --config (protocol, node ids)")
     table = np.array(rows, dtype=float)
     summary = _summary(cfg, table, counts, rejects, source)
+    summary["t0_log_s"] = t0  # the log's timestamp of the first cycle (t = 0)
     return ReplayResult(table, summary)
 
 
