@@ -12,6 +12,7 @@ from __future__ import annotations
 import json
 import os
 import pkgutil
+import shutil
 import subprocess
 import sys
 import venv
@@ -119,8 +120,18 @@ def test_non_editable_install_runs_omr_sim_without_arguments(tmp_path: Path) -> 
     line placed after its own site-packages, so nothing is downloaded but the build backend; this checkout is
     not on its path (the editable install's finder is only activated by a .pth in a site dir, not here).
     """
+    # build from a copy of the tracked sources: setuptools builds in the source folder and reuses a stale
+    # build/lib, which could ship modules that no longer exist (or hide missing ones)
+    tracked = subprocess.run(["git", "ls-files", "-z"], capture_output=True, cwd=ROOT)
+    if tracked.returncode != 0:
+        pytest.skip("not a git checkout: cannot tell the tracked sources")
+    src = tmp_path / "src"
+    for rel in filter(None, tracked.stdout.decode().split("\0")):
+        if (ROOT / rel).is_file():
+            (src / rel).parent.mkdir(parents=True, exist_ok=True)
+            shutil.copy2(ROOT / rel, src / rel)
     wheels = tmp_path / "wheels"
-    r = subprocess.run([sys.executable, "-m", "pip", "wheel", "--no-deps", "-q", "-w", str(wheels), str(ROOT)],
+    r = subprocess.run([sys.executable, "-m", "pip", "wheel", "--no-deps", "-q", "-w", str(wheels), str(src)],
                        capture_output=True, text=True, timeout=300, cwd=tmp_path)
     assert r.returncode == 0, r.stdout + r.stderr
     (wheel,) = wheels.glob("omni_dsc-*.whl")
