@@ -68,7 +68,7 @@ def test_pchip_bounds_are_the_exact_maxima(tmp_path: Path) -> None:
     (tmp_path / "wp.csv").write_text(SQUARE)
     p = WaypointPath(tmp_path / "wp.csv", "pchip")
     A0, A1 = p.bounds()
-    grid = np.linspace(0, 32, 320_001)
+    grid = np.linspace(0, 32, 64_001)  # 0.5 ms: a segment's quadratic derivative is off its peak by < 1e-9 there
     vals = np.array([p.evaluate(t) for t in grid])  # (n, 2, 3)
     assert A0 == pytest.approx(np.abs(vals[:, 0, :]).max(axis=0), abs=1e-12)
     assert A1 == pytest.approx(np.abs(vals[:, 1, :]).max(axis=0), abs=1e-9)
