@@ -13,7 +13,15 @@ import can.util
 import pytest
 import yaml
 
-from drivers.bus import BUS_INTERFACES, FROM_CAN_CONFIG, INTERFACES, BusOpenError, open_bus, resolve_can_config
+from drivers.bus import (
+    BUS_INTERFACES,
+    FROM_CAN_CONFIG,
+    INSTALL_HINTS,
+    INTERFACES,
+    BusOpenError,
+    open_bus,
+    resolve_can_config,
+)
 from firmware_py.config import ConfigError, parse_config
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -32,6 +40,7 @@ def no_can_config(monkeypatch: pytest.MonkeyPatch, tmp_path: Path) -> Path:
 
 def test_the_valid_names_are_python_cans() -> None:
     assert set(INTERFACES) == set(can.interfaces.VALID_INTERFACES)
+    assert set(INSTALL_HINTS) <= set(INTERFACES)  # hints only for names python-can knows
     assert {"pcan", "slcan", "kvaser", "gs_usb", "socketcan", "virtual", "socketcand"} <= set(INTERFACES)
     assert BUS_INTERFACES == (*INTERFACES, FROM_CAN_CONFIG)
 
