@@ -478,18 +478,12 @@ DEFAULT_CONFIG_NAME = "paper.yaml"
 def shipped_config(name: str) -> Path:
     """A file shipped under ``config/`` (e.g. ``paper.yaml``, ``faults/bus-silence.yaml``).
 
-    One lookup for every layout: an installed wheel carries ``config/`` as the package ``firmware_py.configs``
-    (pyproject.toml); a source checkout or an editable install has ``config/`` beside the packages.
+    One lookup for every layout: an installed wheel carries ``config/`` as ``firmware_py/configs/`` (the package
+    ``firmware_py.configs``, pyproject.toml); a source checkout or an editable install has ``config/`` beside
+    the packages.
     """
-    from importlib import resources
-
-    candidates: list[Path] = []
-    try:
-        res = resources.files("firmware_py.configs").joinpath(name)
-        candidates.append(Path(str(res)))
-    except (ModuleNotFoundError, TypeError):
-        pass  # not installed: a plain source checkout
-    candidates.append(Path(__file__).resolve().parent.parent / "config" / name)
+    here = Path(__file__).resolve().parent
+    candidates = [here / "configs" / name, here.parent / "config" / name]
     for cand in candidates:
         if cand.is_file():
             return cand
