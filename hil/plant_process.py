@@ -47,10 +47,10 @@ def run_plant(cfg: Config, bus_kind: str, channel: str, protocol: str, clock: st
             if can_log is not None:
                 import can
 
-                from hil.runner import _OneBusLog  # (the one-bus channel fix of the runner's own log)
+                from drivers.canlog import open_can_log
 
                 log_bus = stack.enter_context(open_bus(bus_kind, channel, **kw))
-                notifier = can.Notifier(log_bus, [_OneBusLog(can.Logger(str(can_log)))], timeout=0.05)
+                notifier = can.Notifier(log_bus, [open_can_log(can_log)], timeout=0.05)
                 stack.callback(notifier.stop)  # stops (flushes, closes) the writer; before the bus closes
             plant = PlantSimulator(cfg, bus, protocol, frame_hook=faults.hook if faults else None,
                                    lockstep=clock == "lockstep",

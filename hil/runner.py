@@ -8,7 +8,8 @@ Bus kinds:
   (``omr plant``), as controller and robot would face each other over a real bus;
 * ``socketcan`` — the kernel's CAN (``vcan0`` in HIL, ``can0`` on the robot); plant as its own process.
 
-A third bus on the same channel listens to everything for the CAN log (python-can's BLF/ASC writers).
+A third bus on the same channel listens to everything for the CAN log (drivers/canlog.py: python-can's writers,
+the format by suffix).
 """
 
 from __future__ import annotations
@@ -25,11 +26,11 @@ from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Any
 
-import can
 import numpy as np
 import yaml
 
 from drivers.bus import open_bus
+from drivers.canlog import open_can_log
 from drivers.motor_group import MotorGroup
 from drivers.protocol import frame_bits, get_protocol
 from firmware_py.config import Config, feasibility_problems, to_dict
@@ -139,12 +140,12 @@ def run_hil(cfg: Config, o: HILOptions) -> tuple[dict[str, Any], int]:
             bus_kw["preserve_timestamps"] = True  # frames carry the simulated time (the emulator stamps it)
         # in-process: hil/inproc_bus.py (no copy per receiver; the CAN log a ring on the channel, no third bus)
         open_one = functools.partial(open_virtual, cfg.hil.virtual_bus, channel, **bus_kw) if in_process else \
-            functools.partial(open_bus, cfg.bus.interface, channel, **bus_kw)
+            functools.partial(open_bus, cfg.bus.interface, channel, cfg.bus.bitrate, **bus_kw)
         robot_bus = stack.enter_context(open_one())
         log_path = out / f"can.{o.log_format}"
         if in_process or o.robot:
-            stop_log = start_can_log(_OneBusLog(can.Logger(str(log_path))), channel,
-                                     in_process and cfg.hil.virtual_bus == "inproc", open_one)
+            stop_log = start_can_log(open_can_log(log_path), channel, in_process and cfg.hil.virtual_bus == "inproc",
+                                     open_one)
             stack.callback(stop_log)
         else:  # the plant's process writes the log (no logging thread in this process, next to the loop)
             def stop_log() -> None:
@@ -297,25 +298,6 @@ def _wait_ready(group: MotorGroup, timeout: float, proc: subprocess.Popen[bytes]
             group.startup()
             next_startup = time.monotonic() + 1.0
     return False
-
-
-class _OneBusLog(can.Listener):
-    """The CAN log of the one bus of a run: frames go to python-can's writer with ``channel`` cleared.
-
-    python-can's BLF/ASC writers turn a channel *name*'s trailing digits into the channel number
-    (``omr-hil-99999`` → 99999), which overflows BLF's u16 field and kills the listener thread; the log of a
-    single bus needs no channel number, the writer's default (1) is used.
-    """
-
-    def __init__(self, writer: can.Listener) -> None:
-        self.writer = writer
-
-    def on_message_received(self, msg: can.Message) -> None:
-        msg.channel = None  # this listener's own copy of the frame (each bus receives its own)
-        self.writer.on_message_received(msg)
-
-    def stop(self) -> None:
-        self.writer.stop()
 
 
 def _start_hub(port: int) -> tuple[subprocess.Popen[bytes], int]:
