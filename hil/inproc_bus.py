@@ -355,7 +355,7 @@ class FrameLog:
         """Write every frame recorded so far to the listener, in send order; returns how many."""
         with self._flush_lock:
             frames = [f for r in self._rings for f in r.take()]
-            frames.sort(key=lambda f: (f[0], f[1]))
+            frames.sort(key=lambda f: (f[1], f[0]))  # send order (a channel-wide counter), then time
             for ts, _seq, arb, flags, dlc, data in frames:
                 self.listener.on_message_received(can.Message(
                     timestamp=ts, arbitration_id=arb, is_extended_id=bool(flags & _EXT),
