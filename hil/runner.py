@@ -132,7 +132,8 @@ def run_hil(cfg: Config, o: HILOptions) -> tuple[dict[str, Any], int]:
         port = o.port if o.port is not None else cfg.bus.port
         if cfg.bus.interface == "socketcand":
             # the hub in a process of its own, as socketcand would be: its threads do not share our GIL
-            hub, port = _start_hub(o.port if o.port is not None else 0)
+            fifo = cfg.loop.priority - 1 if cfg.loop.clock == "realtime" and cfg.loop.sched_fifo else 0
+            hub, port = _start_hub(o.port if o.port is not None else 0, fifo)
             stack.callback(_end_process, hub)
         bus_kw: dict[str, Any] = {"host": "127.0.0.1", "port": port} if cfg.bus.interface == "socketcand" else {}
         lockstep_in_process = in_process and cfg.loop.clock == "lockstep"
@@ -300,9 +301,10 @@ def _wait_ready(group: MotorGroup, timeout: float, proc: subprocess.Popen[bytes]
     return False
 
 
-def _start_hub(port: int) -> tuple[subprocess.Popen[bytes], int]:
+def _start_hub(port: int, fifo_priority: int = 0) -> tuple[subprocess.Popen[bytes], int]:
     """Start ``python -m hil.socketcand_hub`` on 127.0.0.1 and return it with the port it listens on."""
-    proc = subprocess.Popen([sys.executable, "-m", "hil.socketcand_hub", "--host", "127.0.0.1", "--port", str(port)],
+    proc = subprocess.Popen([sys.executable, "-m", "hil.socketcand_hub", "--host", "127.0.0.1", "--port", str(port),
+                             "--sched-fifo", str(max(0, fifo_priority))],
                             stdout=subprocess.PIPE, stderr=subprocess.DEVNULL)
     assert proc.stdout is not None
     line = proc.stdout.readline().decode(errors="replace").strip()  # "socketcand hub listening on HOST:PORT"

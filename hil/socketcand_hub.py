@@ -51,6 +51,7 @@ import contextlib
 import dataclasses
 import logging
 import math
+import os
 import selectors
 import signal
 import socket
@@ -830,6 +831,9 @@ def _parse_args(argv: Sequence[str] | None) -> argparse.Namespace:
         "--stats-interval", type=float, default=0.0, help="print counters every S seconds (0 = only at exit)"
     )
     parser.add_argument("-v", "--verbose", action="store_true", help="log every client")
+    parser.add_argument("--sched-fifo", type=int, default=0, metavar="PRIO",
+                        help="run the hub's threads under SCHED_FIFO at this priority (0: no; a realtime HIL's bus "
+                             "must not stall while the loop runs; ignored where not permitted)")
     args = parser.parse_args(argv)
     if not 0 <= args.port <= 65535:
         parser.error(f"--port must be 0..65535, got {args.port}")
@@ -871,6 +875,9 @@ def main(argv: Sequence[str] | None = None) -> int:
         stop.set()
 
     previous = {sig: signal.signal(sig, _on_signal) for sig in (signal.SIGINT, signal.SIGTERM)}
+    if args.sched_fifo > 0:  # before any thread starts: they inherit it
+        with contextlib.suppress(OSError, AttributeError):
+            os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(args.sched_fifo))
     hub = SocketcandHub(
         args.host,
         args.port,
