@@ -80,17 +80,10 @@ motors:
 
 loop:
   clock: realtime
+  # SCHED_FIFO for the loop and the emulated drives (the default, loop.sched_fifo; needs root or CAP_SYS_NICE),
+  # and the supervisor counts feedback age in the loop's own running time (a stall of the whole machine is
+  # credited, safety.max_loop_gap_s bounds it): the defaults of safety: and hil: hold on this shared VM. The
+  # estimator's angle σ includes the timing of a realtime reading (estimator.timing_sigma_s).
 
 hil:
-  watchdog_timeout_s: 0.5  # the drives' CAN watchdog, loose enough for this VM's stalls (see safety: below)
   encoder_rate_hz: 1000.0  # C620 feedback rate
-
-safety:
-  # This shared 2-core VM stalls a process for 5–60 ms about twice a second (a bare 1 kHz loop under
-  # SCHED_FIFO shows it too, up to 110 ms: hypervisor steal). A 20 ms feedback timeout trips on those stalls.
-  feedback_timeout_s: 0.25
-
-estimator:
-  # Realtime: a reading's age is known only to the bus timestamp's accuracy; at ~2.5 rad/s a 0.5 ms timing
-  # error is 1e-3 rad, ~6× the quantisation σ. Trust the angle accordingly (the drives' speed fills in).
-  angle_sigma: 0.002
