@@ -1,14 +1,14 @@
-"""Cost of one estimator update, and how much of it is filterpy.
+"""Cost of one estimator update: the in-place filter of the loop against filterpy's, and what allocates.
 
 Each iteration times, back to back and with the same inputs:
 
-* ``total``    — :meth:`StateEstimator.update` (3 × filterpy predict + update, our glue, odometry);
-* ``filterpy`` — 3 × ``KalmanFilter.predict(u)`` + ``update(z, R, H)`` alone, on a shadow set of filters;
+* ``total``    — :meth:`StateEstimator.update` (3 wheel filters in place, odometry), what the loop runs;
+* ``filterpy`` — the same update on :class:`FilterpyWheelEstimator` (filterpy's KalmanFilter, the reference);
 * ``odometry`` — :meth:`OmniOdometry.update` alone, on a shadow odometry.
 
 Interleaving them in one run makes the ratios robust to the machine's load even when the absolute numbers
 are not. A second, short pass under tracemalloc reports the transient memory one update allocates (peak
-minus steady state): all of it is filterpy's, which rebinds x, P, K, S, … on every call.
+minus steady state): 0 for the in-place filter, filterpy's arrays for the reference.
 
 Usage: ``python tools/bench_estimator.py [--updates N] [--gc] [--angle-only]``
 """
@@ -28,7 +28,7 @@ import numpy as np
 if __package__ in (None, ""):  # run as a script: make the repository importable
     sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from firmware_py.estimator import OmniOdometry, StateEstimator, WheelStateEstimator
+from firmware_py.estimator import FilterpyWheelEstimator, OmniOdometry, StateEstimator
 from firmware_py.model import RobotParams
 
 PAPER = RobotParams(m=10.0, Iv=20.0, Iw=0.1, r=0.1, L=0.5, c=0.01, k=1.0)  # CONTROL.md §5
@@ -53,22 +53,30 @@ def percentiles_us(samples_ns: np.ndarray) -> tuple[float, float]:
     return float(p50) / 1e3, float(p99) / 1e3
 
 
+def _transient_bytes(est: StateEstimator, t0: float, a: list, s: list | None, tau: list, m: int) -> float:
+    tracemalloc.start()
+    peaks = np.zeros(m)
+    for k in range(m):
+        before = tracemalloc.get_traced_memory()[0]
+        tracemalloc.reset_peak()
+        est.update(t0 + (k + 1) * 1e-3, a, s, tau)
+        peaks[k] = tracemalloc.get_traced_memory()[1] - before
+    tracemalloc.stop()
+    return float(np.median(peaks))
+
+
 def run(n: int, angle_only: bool, keep_gc: bool) -> dict[str, float]:
     """Time ``n`` updates; return p50/p99 [µs] of each part and the ratios."""
     t, angles, speeds, tau = synthetic_inputs(n + 1)
+    # the loop hands the estimator Python lists (reading a numpy array's elements would allocate)
+    A, S, U = angles.tolist(), speeds.tolist(), tau.tolist()
     est = StateEstimator(PAPER)
-    est.reset([0.0, 0.0, 0.0], [0.0, 0.0, 0.0])
-    est.update(float(t[0]), angles[0], None if angle_only else speeds[0], tau[0])
-
-    shadow = WheelStateEstimator(PAPER)
-    shadow.start(angles[0], [0.0, 0.0, 0.0])
-    kfs = shadow.filters
-    z = np.zeros(1 if angle_only else 2)
-    R = shadow._R1 if angle_only else shadow._R2
-    H = shadow._H1 if angle_only else shadow._H2
-    u = np.zeros(3)
+    ref = StateEstimator(PAPER, FilterpyWheelEstimator(PAPER))
+    for e in (est, ref):
+        e.reset([0.0, 0.0, 0.0], [0.0, 0.0, 0.0])
+        e.update(float(t[0]), A[0], None if angle_only else S[0], U[0])
     odo = OmniOdometry(PAPER)
-    odo.reset([0.0, 0.0, 0.0], angles[0])
+    odo.reset([0.0, 0.0, 0.0], A[0])
 
     total = np.zeros(n, dtype=np.int64)
     kf_ns = np.zeros(n, dtype=np.int64)
@@ -79,25 +87,16 @@ def run(n: int, angle_only: bool, keep_gc: bool) -> dict[str, float]:
         gc.disable()
     try:
         for k in range(n):
-            a, s, tq = angles[k + 1], speeds[k + 1], tau[k]
+            a, s, tq = A[k + 1], S[k + 1], U[k]
             tk = float(t[k + 1])
             spd = None if angle_only else s
-
             t0 = clock()
             est.update(tk, a, spd, tq)
             t1 = clock()
-            u[:] = tq
-            for i in range(3):
-                kf = kfs[i]
-                kf.predict(u=u)
-                z[0] = a[i]
-                if not angle_only:
-                    z[1] = s[i]
-                kf.update(z, R, H)
+            ref.update(tk, a, spd, tq)
             t2 = clock()
-            odo.update(a, est.wheels.omega)
+            odo.update(a, est.wheels.omega_l)
             t3 = clock()
-
             total[k] = t1 - t0
             kf_ns[k] = t2 - t1
             odo_ns[k] = t3 - t2
@@ -108,22 +107,12 @@ def run(n: int, angle_only: bool, keep_gc: bool) -> dict[str, float]:
     res: dict[str, float] = {}
     for name, arr in (("total", total), ("filterpy", kf_ns), ("odometry", odo_ns)):
         res[f"{name}_p50_us"], res[f"{name}_p99_us"] = percentiles_us(arr)
-    res["filterpy_share_p50"] = res["filterpy_p50_us"] / res["total_p50_us"]
-    res["filterpy_share_mean"] = float(kf_ns.mean() / total.mean())
+    res["speedup_p50"] = res["filterpy_p50_us"] / res["total_p50_us"]
     res["odometry_share_p50"] = res["odometry_p50_us"] / res["total_p50_us"]
-    res["ours_share_mean"] = 1.0 - res["filterpy_share_mean"]
-
-    # transient allocation of one update (peak − current), short pass under tracemalloc
     m = min(n, 500)
-    tracemalloc.start()
-    peaks = np.zeros(m)
-    for k in range(m):
-        before = tracemalloc.get_traced_memory()[0]
-        tracemalloc.reset_peak()
-        est.update(float(t[-1]) + (k + 1) * 1e-3, angles[-1], None if angle_only else speeds[-1], tau[-1])
-        peaks[k] = tracemalloc.get_traced_memory()[1] - before
-    tracemalloc.stop()
-    res["transient_bytes_per_update"] = float(np.median(peaks))
+    spd = None if angle_only else S[-1]
+    res["transient_bytes_per_update"] = _transient_bytes(est, float(t[-1]), A[-1], spd, U[-1], m)
+    res["transient_bytes_filterpy"] = _transient_bytes(ref, float(t[-1]), A[-1], spd, U[-1], m)
     return res
 
 
@@ -138,14 +127,13 @@ def main(argv: list[str] | None = None) -> int:
     r = run(args.updates, args.angle_only, args.gc)
     mode = "angle only" if args.angle_only else "angle + speed"
     print(f"estimator update, {mode}, {args.updates} updates, gc {'on' if args.gc else 'off'} while timing")
-    print(f"  total     p50 {r['total_p50_us']:7.1f} µs   p99 {r['total_p99_us']:7.1f} µs")
-    print(f"  filterpy  p50 {r['filterpy_p50_us']:7.1f} µs   p99 {r['filterpy_p99_us']:7.1f} µs   (3 × predict+update)")
+    print(f"  in place  p50 {r['total_p50_us']:7.1f} µs   p99 {r['total_p99_us']:7.1f} µs   (3 filters + odometry)")
+    print(f"  filterpy  p50 {r['filterpy_p50_us']:7.1f} µs   p99 {r['filterpy_p99_us']:7.1f} µs   (same, filterpy)")
     print(f"  odometry  p50 {r['odometry_p50_us']:7.1f} µs   p99 {r['odometry_p99_us']:7.1f} µs")
-    print(
-        f"  share of the update that is filterpy: {r['filterpy_share_p50']:.2f} (p50 ratio), "
-        f"{r['filterpy_share_mean']:.2f} (mean ratio); odometry {r['odometry_share_p50']:.2f} (p50 ratio)"
-    )
-    print(f"  transient allocation per update: {r['transient_bytes_per_update']:.0f} B (filterpy's arrays)")
+    print(f"  filterpy / in place: {r['speedup_p50']:.1f}× (p50); odometry's share of the update "
+          f"{r['odometry_share_p50']:.2f}")
+    print(f"  transient allocation per update: {r['transient_bytes_per_update']:.0f} B in place, "
+          f"{r['transient_bytes_filterpy']:.0f} B with filterpy (its per-call arrays)")
     return 0
 
 
