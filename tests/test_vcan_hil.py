@@ -45,8 +45,10 @@ def test_plant_process_heartbeats_come_from_the_kernel_broadcast_manager(tmp_pat
 
     cfg = load_config()
     cfg_file = tmp_path / "paper.yaml"
+    # the plant at normal priority: under SCHED_FIFO (loop.sched_fifo, the default) it would take the CPU from
+    # this test's reader in the uniprocessor UML guest, and the reader would see few of the heartbeats
     cfg_file.write_text((__import__("pathlib").Path(__file__).resolve().parents[1] / "config" / "paper.yaml")
-                        .read_text())
+                        .read_text() + "\nloop:\n  sched_fifo: false\n")
     proc = subprocess.Popen([sys.executable, "-m", "firmware_py", "plant", "--config", str(cfg_file), "--bus",
                              "socketcan", "--channel", "vcan0", "--protocol", "odrive", "--clock", "realtime",
                              "--duration", "120"], stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
