@@ -4,7 +4,7 @@ VENV := .venv
 BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed
 
-.PHONY: install demo test test-vcan lint bench clean
+.PHONY: install demo test test-vcan lint bench bench-loop clean
 
 $(BIN)/python:
 	$(PY) -m venv $(VENV)
@@ -33,6 +33,10 @@ lint: $(STAMP)
 bench: $(STAMP)
 	$(BIN)/python tools/bench_step.py
 	$(BIN)/python tools/bench_sim.py
+
+# the real-time budget, before (e53f85d) and after, with the machine's floor, and the realtime outcomes (≈ 16 min)
+bench-loop: $(STAMP)
+	$(BIN)/python tools/bench_loop.py --outcomes
 
 clean:
 	rm -rf $(VENV) out .pytest_cache

@@ -300,7 +300,7 @@ class LoopConfig:
 
 @dataclass(frozen=True)
 class EstimatorConfig:
-    """Kalman filter per wheel (filterpy) and odometry."""
+    """Kalman filter per wheel (filterpy's equations, in place) and odometry."""
 
     encoder_cpr: int = param(8192, "encoder counts per motor revolution", "", ge=1)
     angle_sigma: float = param(0.0, "std of a wheel-angle reading; 0: the encoder's quantisation (2π/cpr/N)/√12, "

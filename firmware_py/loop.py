@@ -6,7 +6,9 @@ One cycle (SYSTEM.md data flow), period ``sim.Ts``:
    feedback of this cycle (in-process, the plant has already run; across processes, wait for it);
 2. collect the wheels' feedback (MotorGroup), note which wheels are fresh;
 3. estimate q, q̇ (Kalman filter per wheel + odometry);
-4. controller step → τ; the safety supervisor checks and clamps τ (a second line of defence);
+4. controller step → τ, given the period that passed since the previous step (a skipped period is a longer
+   step for its integrators); the safety supervisor checks — with the loop's own gap, which it does not blame
+   on the drives — and clamps τ (a second line of defence);
 5. send τ; push one telemetry row (preallocated ring).
 
 Everything is allocated in the constructor. After the loop: metrics, the trace and the CAN log are
@@ -103,7 +105,6 @@ class ControlLoop:
         self.tau_prev = np.zeros(3)
         self.last_fb_t = np.zeros(3)
         self.fb_age = np.zeros(3)
-        self.angle_now = np.zeros(3)  # realtime: wheel angles carried forward to the cycle's time
         self.telemetry = TelemetryRing(TELEMETRY_COLUMNS, cfg.loop.telemetry_rows)
         self._row = np.zeros(len(TELEMETRY_COLUMNS))
 
@@ -279,6 +280,10 @@ class ControlLoop:
         timing["max_gap_ms"] = float(gaps.max() * 1e3) if len(gaps) else 0.0
         # the start-up of the run itself: garbage collection and freeze, then up to the first cycle
         timing["startup_ms"] = {"gc": 1e3 * t_gc, "total": 1e3 * (t_first - t_run0)}
+        # the first cycles (cold caches, first calls) against the rest
+        first = stats.step_s[: min(m, 100)] * 1e6
+        timing["first_100_step_us"] = {"p50": float(np.percentile(first, 50)), "max": float(first.max())} \
+            if len(first) else {}
         for j in range(3):
             self.tau_cmd[j], self.tau_prev[j], self.last_fb_t[j], self.fb_age[j] = (
                 tau_cmd[j], tau_prev[j], last_fb_t[j], fb_age[j])

@@ -148,7 +148,7 @@ def omr_hil(tree: Path, args: list[str], duration: float, out: Path) -> dict[str
         "stop_reason": s.get("stop_reason"), "stop_time_s": s.get("stop_time_s"), "stop_detail": s.get("stop_detail"),
         "max_loop_gap_ms": s.get("max_loop_gap_ms"), "startup_ms": loop.get("startup_ms"),
         "max_state_ratio": m.get("max_state_ratio"), "violation_time_s": m.get("violation_time_s"),
-        "gaps_over_ms": loop.get("gaps_over_ms"),
+        "gaps_over_ms": loop.get("gaps_over_ms"), "first_100_step_us": loop.get("first_100_step_us"),
     }
 
 
@@ -172,7 +172,8 @@ def cell(r: dict[str, Any]) -> tuple[str, str, str, str]:
 # --------------------------------------------------------------------------------------------------
 
 
-def judge_fault(r: dict[str, Any], expected: dict[str, Any]) -> tuple[bool, str]:
+def judge_fault(r: dict[str, Any], expected: dict[str, Any], wheel: int | None = None) -> tuple[bool, str]:
+    """As the scenario's ``expected:`` says (a safe stop also naming ``wheel``), every bound held."""
     if "error" in r:
         return False, "error: " + r["error"][:80]
     reason = r["stop_reason"]
@@ -181,6 +182,8 @@ def judge_fault(r: dict[str, Any], expected: dict[str, Any]) -> tuple[bool, str]
         ok = reason == "completed" and r["rc"] == 0 and held
     else:
         ok = reason == expected.get("stop_reason") and r["rc"] == 1 and held
+        if wheel is not None and f"wheel {wheel} " not in (r.get("stop_detail") or ""):
+            ok = False
     what = reason if reason == "completed" else f"{reason} at {_f(r['stop_time_s'], '{:.3f}')} s"
     return ok, what + ("" if held else " (a bound was crossed)")
 
@@ -200,12 +203,17 @@ def outcomes(tree: Path, tmp: Path, runs: int, duration: float, label: str) -> l
         lines.append(f"| paper.yaml --protocol {proto} --clock realtime --duration {duration:g} | completes | "
                      + "; ".join(w for _, w in res) + f" | {sum(ok for ok, _ in res)}/{runs} |")
     for f in sorted((tree / "config" / "faults").glob("*.yaml")):
-        exp = (yaml.safe_load(f.read_text()) or {}).get("expected", {})
+        data = yaml.safe_load(f.read_text()) or {}
+        exp = data.get("expected", {})
+        wheel = None  # the wheel a safe stop must name (bus-silence: the first in order)
+        if exp.get("outcome") == "safe_stop":
+            wheel = next((data[k]["wheel"] for k in ("wheel_dropout", "driver_error") if k in data), 0)
         res = []
         for k in range(runs):
             r = omr_hil(tree, ["--config", "config/paper.yaml", "--clock", "realtime", "--faults",
                                f"config/faults/{f.name}"], duration, tmp / f"{label}-{f.stem}-{k}")
-            res.append(judge_fault(r, exp))
+            ok, what = judge_fault(r, exp, wheel)
+            res.append((ok, what + ("" if "error" in r else f", {r['miss_pct']:.1f} % misses")))
         want = exp.get("outcome", "completes") + (f" ({exp['stop_reason']})" if exp.get("stop_reason") else "")
         lines.append(f"| faults/{f.name} (odrive, realtime, {duration:g} s) | {want} | "
                      + "; ".join(w for _, w in res) + f" | {sum(ok for ok, _ in res)}/{runs} |")
@@ -280,6 +288,13 @@ def main(argv: list[str] | None = None) -> int:
                    + "/".join(str(v) for v in f["gaps_over_ms"].values()) + " | | | | | |")
     est = [report["rows"][k]["after"]["phases_p50"][1] for k in report["rows"]
            if "phases_p50" in report["rows"][k].get("after", {})]
+    for key, row in report["rows"].items():
+        r = row.get("after", {})
+        su, f100 = r.get("startup_ms"), r.get("first_100_step_us")
+        if su and f100:
+            out.append(f"start-up, after, {key}: gc.collect + freeze {su['gc']:.0f} ms, first cycle "
+                       f"{su['total']:.0f} ms after run(); first 100 cycles' step p50 {f100['p50']:.0f} µs, "
+                       f"max {f100['max']:.0f} µs")
     out += ["", f"load average at the end {report['load_end'][0]:.2f}; estimator (3 wheels) p50 in the loop, after: "
             + ", ".join(_f(v) for v in est) + " µs (target ≤ 25)",
             "targets: in-process 1 kHz step p50 ≤ 100 µs, p99 ≤ 300 µs; misses < 0.5 % in process, < 1 % with the "
