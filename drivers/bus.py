@@ -32,7 +32,17 @@ _CAN_SETUP = "sudo ip link set {ch} up type can bitrate 1000000"
 
 
 class BusOpenError(RuntimeError):
-    """The bus could not be opened; the message says why and what to do."""
+    """The bus could not be opened; the message says why and what to do.
+
+    ``kind`` classifies the cause (``no_socketcan``, ``no_device``, ``down``, ``permission``, ``unreachable``,
+    ``other``) so that a caller can replace the generic advice with one that fits its context (``omr run`` has
+    no ``--bus`` option); ``problem`` is the cause alone, without advice.
+    """
+
+    def __init__(self, message: str, kind: str = "other", problem: str | None = None) -> None:
+        super().__init__(message)
+        self.kind = kind
+        self.problem = problem or message
 
 
 def _is_virtual_can_name(channel: str) -> bool:
@@ -62,17 +72,18 @@ def _open_socketcan(channel: str, kw: dict[str, Any]) -> can.BusABC:
     except OSError as e:
         code = e.errno
         if code == errno.EAFNOSUPPORT:
+            problem = "this kernel has no SocketCAN (socket(AF_CAN) failed with errno 97, EAFNOSUPPORT)"
             raise BusOpenError(
-                "this kernel has no SocketCAN (socket(AF_CAN) failed with errno 97, EAFNOSUPPORT): "
-                "use --bus virtual or socketcand here, or run the command inside "
-                "../shared/tools/vcan-uml/vcan-uml-run (a kernel with vcan0)"
+                f"{problem}: a kernel with CAN support is needed (CONFIG_CAN); without one, HIL runs use the "
+                "virtual or socketcand bus, or ../shared/tools/vcan-uml/vcan-uml-run (a kernel with vcan0)",
+                kind="no_socketcan", problem=problem,
             ) from e
         if code == errno.ENODEV:
-            raise BusOpenError(f"{channel} not found: run `{_setup_hint(channel)}`") from e
+            raise BusOpenError(f"{channel} not found: run `{_setup_hint(channel)}`", kind="no_device") from e
         if code == errno.ENETDOWN:
-            raise BusOpenError(f"{channel} is down: run `sudo ip link set up {channel}`") from e
+            raise BusOpenError(f"{channel} is down: run `sudo ip link set up {channel}`", kind="down") from e
         if code in (errno.EPERM, errno.EACCES):
-            raise BusOpenError(f"no permission to open {channel}: {e.strerror}") from e
+            raise BusOpenError(f"no permission to open {channel}: {e.strerror}", kind="permission") from e
         raise BusOpenError(f"cannot open socketcan channel {channel}: {e}") from e
     try:
         _check_link(channel)

@@ -135,6 +135,8 @@ class DJIProtocol(MotorProtocol):
     """
 
     name = "dji"
+    node_ids = range(MIN_ESC_ID, MAX_ESC_ID + 1)  # feedback ids 0x201..0x208
+    node_id_name = "ESC id"
 
     def __init__(
         self,
@@ -163,6 +165,7 @@ class DJIProtocol(MotorProtocol):
         self._slots: list[tuple[bytearray, int, float]] = []  # (frame data, byte offset, raw per N·m)
         self._index: dict[int, int] = {}
         self._torque_constant: list[float] = []
+        self._rpm_limit: list[float] = []  # per wheel [rpm at the rotor], from WheelConfig.max_speed
         # multi-turn unwrapping state, per wheel
         self._count: list[int] = []
         self._prev_raw: list[int] = []
@@ -171,8 +174,6 @@ class DJIProtocol(MotorProtocol):
 
     def _configure(self, wheels: tuple[WheelConfig, ...]) -> None:
         for w in wheels:
-            if not MIN_ESC_ID <= w.node_id <= MAX_ESC_ID:
-                raise ProtocolConfigError(f"dji: ESC id (node_id) must be 1..8, got {w.node_id}")
             if w.torque_constant is None:
                 raise ProtocolConfigError(
                     f"dji: wheel with ESC id {w.node_id} needs torque_constant [N·m/A at the rotor]"
@@ -193,6 +194,7 @@ class DJIProtocol(MotorProtocol):
             for w in wheels
         ]
         self._torque_constant = [float(w.torque_constant) for w in wheels]  # type: ignore[arg-type]
+        self._rpm_limit = [w.max_motor_speed / _RAD_S_PER_RPM for w in wheels]
         self._index = {feedback_id(w.node_id): i for i, w in enumerate(wheels)}
         n = len(wheels)
         self._count = [0] * n
@@ -236,7 +238,11 @@ class DJIProtocol(MotorProtocol):
         if msg.dlc != 8 or len(data) != 8:
             return REJECT_DLC
         raw, rpm, current, temperature = _FEEDBACK_U8.unpack_from(data)
-        if raw >= ANGLE_COUNTS:
+        lim = self._rpm_limit[i]
+        fs = self._full_scale_raw
+        # every field is an integer of its range by construction; plausible is narrower: the angle within one
+        # rotor turn, the speed within the configured limit, the current within the command scale
+        if raw >= ANGLE_COUNTS or not -lim <= rpm <= lim or not -fs <= current <= fs:
             return REJECT_VALUE
         t = msg.timestamp
         prev = self._prev_raw[i]

@@ -120,6 +120,9 @@ _CLOSED_LOOP = int(AxisState.CLOSED_LOOP_CONTROL)
 _TAU = 2.0 * math.pi
 #: Largest finite float32: bigger magnitudes cannot be packed as "f".
 FLOAT32_MAX = 3.4028234663852886e38
+#: Plausibility limit on a reported position [rev]: beyond 2²⁴ a float32 cannot resolve one revolution, so the
+#: value carries no angle (a real pos_estimate gets there after 2²⁴ motor turns, 46 h at 100 rev/s).
+POS_LIMIT_REV = float(2**24)
 
 # --------------------------------------------------------------------------------------------------
 # Codec
@@ -247,6 +250,7 @@ class ODriveProtocol(MotorProtocol):
     """
 
     name = "odrive"
+    node_ids = range(0, MAX_NODE_ID + 1)  # 6 bits of the 11-bit id (node_id << 5 | cmd)
 
     def __init__(self, torque_limit_Nm: float = math.inf) -> None:
         super().__init__()
@@ -257,15 +261,14 @@ class ODriveProtocol(MotorProtocol):
         self._tx_data: list[bytearray] = []
         self._encoder_index: dict[int, int] = {}
         self._heartbeat_index: dict[int, int] = {}
+        self._vel_limit: list[float] = []  # per wheel [rev/s at the motor], from WheelConfig.max_speed
 
     def _configure(self, wheels: tuple[WheelConfig, ...]) -> None:
-        for w in wheels:
-            if w.node_id > MAX_NODE_ID:
-                raise ProtocolConfigError(f"odrive: node_id must be 0..{MAX_NODE_ID}, got {w.node_id}")
         self._tx = [message(w.node_id, SET_INPUT_TORQUE, bytearray(8)) for w in wheels]
         self._tx_data = [m.data for m in self._tx]
         self._encoder_index = {arbitration_id(w.node_id, GET_ENCODER_ESTIMATES): i for i, w in enumerate(wheels)}
         self._heartbeat_index = {arbitration_id(w.node_id, HEARTBEAT): i for i, w in enumerate(wheels)}
+        self._vel_limit = [w.max_motor_speed / _TAU for w in wheels]
 
     def torque_messages(self, torques_motor_Nm: Sequence[float]) -> list[can.Message]:
         data = self._tx_data
@@ -293,7 +296,9 @@ class ODriveProtocol(MotorProtocol):
             if msg.dlc != 8 or len(data) != 8:
                 return REJECT_DLC
             pos, vel = _FLOAT_FLOAT.unpack_from(data)
-            if not (math.isfinite(pos) and math.isfinite(vel)):
+            lim = self._vel_limit[i]
+            # physical limits, not only finiteness (a NaN fails every comparison): ±3.4e38 is a float32 too
+            if not (-POS_LIMIT_REV < pos < POS_LIMIT_REV and -lim < vel < lim):
                 return REJECT_VALUE
             out.motor_pos[i] = pos * _TAU
             out.motor_vel[i] = vel * _TAU

@@ -99,6 +99,10 @@ class MotorProtocol(ABC):
 
     #: Registry name, as in :data:`PROTOCOLS` and the config's ``protocol:`` key.
     name: ClassVar[str] = ""
+    #: The node ids (bus addresses) the protocol can address; config validation reads it from here.
+    node_ids: ClassVar[range] = range(0)
+    #: What the protocol calls a node id, for messages (``ESC id``…).
+    node_id_name: ClassVar[str] = "node id"
 
     def __init__(self) -> None:
         self._wheels: tuple[WheelConfig, ...] = ()
@@ -119,8 +123,20 @@ class MotorProtocol(ABC):
         ids = [w.node_id for w in wheels]
         if len(set(ids)) != len(ids):
             raise ProtocolConfigError(f"{self.name}: node ids must be distinct, got {ids}")
+        for n in ids:
+            problem = self.node_id_problem(n)
+            if problem:
+                raise ProtocolConfigError(f"{self.name}: {problem}")
         self._configure(wheels)
         self._wheels = wheels
+
+    @classmethod
+    def node_id_problem(cls, node_id: int) -> str | None:
+        """Why ``node_id`` cannot be addressed by this protocol, or None if it can."""
+        r = cls.node_ids
+        if node_id in r:
+            return None
+        return f"{cls.node_id_name} {node_id} cannot be addressed ({cls.node_id_name}s are {r.start}..{r.stop - 1})"
 
     @abstractmethod
     def _configure(self, wheels: tuple[WheelConfig, ...]) -> None:

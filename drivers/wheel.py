@@ -37,12 +37,17 @@ class WheelConfig:
         Motor torque per ampere [N·m/A] at the motor shaft; needed only by current-commanded drivers
         (DJI). For an M3508 the datasheet's 0.3 N·m/A is at the gearbox output, i.e. 0.3 / (3591/187)
         ≈ 0.0156 N·m/A at the rotor whose speed the C620 reports.
+    max_speed : float
+        Plausibility limit on the wheel speed a drive reports [rad/s at the wheel, > 0, may be inf]: a
+        feedback frame beyond it is rejected as ``REJECT_VALUE`` (the protocol compares at the motor, ×
+        gear_ratio). From the config: :func:`firmware_py.config.wheel_speed_limit`.
     """
 
     node_id: int
     gear_ratio: float = 1.0
     direction: int = 1
     torque_constant: float | None = None
+    max_speed: float = math.inf
 
     def __post_init__(self) -> None:
         if not isinstance(self.node_id, int) or isinstance(self.node_id, bool) or self.node_id < 0:
@@ -55,6 +60,13 @@ class WheelConfig:
             math.isfinite(self.torque_constant) and self.torque_constant > 0.0
         ):
             raise ValueError(f"torque_constant must be a finite number > 0 [N·m/A], got {self.torque_constant!r}")
+        if not self.max_speed > 0.0:  # inf allowed (no limit), NaN not
+            raise ValueError(f"max_speed must be > 0 [rad/s] (inf: no limit), got {self.max_speed!r}")
+
+    @property
+    def max_motor_speed(self) -> float:
+        """The plausibility limit at the motor [rad/s]: max_speed · gear_ratio."""
+        return self.max_speed * self.gear_ratio
 
     @property
     def torque_scale(self) -> float:

@@ -199,8 +199,15 @@ class SimConfig:
 
 
 def _check_drives(name: str, node_ids: tuple[int, ...], direction: tuple[int, ...]) -> None:
+    from drivers.protocol import protocol_class  # the protocol module owns the range of its node ids
+
     if len(node_ids) != 3 or len(set(node_ids)) != 3:
         raise ValueError(f"motors.{name}.node_ids: expected 3 distinct node ids, got {list(node_ids)}")
+    proto = protocol_class(name)
+    for i, n in enumerate(node_ids):
+        problem = proto.node_id_problem(n)
+        if problem:
+            raise ValueError(f"motors.{name}.node_ids[{i}]: {problem}")
     if len(direction) != 3 or any(d not in (1, -1) for d in direction):
         raise ValueError(f"motors.{name}.direction: expected three values of +1 or −1, got {list(direction)}")
 
@@ -233,6 +240,11 @@ class DJIDrivesConfig:
         _check_drives("dji", self.node_ids, self.direction)
 
 
+#: the default plausibility limit on a reported wheel speed, as a multiple of the fastest wheel speed the
+#: velocity bounds allow (see :func:`wheel_speed_limit`)
+WHEEL_SPEED_HEADROOM = 10.0
+
+
 @dataclass(frozen=True)
 class MotorsConfig:
     """The wheel drives on the CAN bus; ``protocol`` names which sub-section is used."""
@@ -240,6 +252,10 @@ class MotorsConfig:
     protocol: str = param("odrive", "motor-driver protocol", choices=("odrive", "dji"))
     odrive: ODriveDrivesConfig = section(ODriveDrivesConfig)
     dji: DJIDrivesConfig = section(DJIDrivesConfig)
+    max_wheel_speed: float | None = param(
+        None, "plausibility limit: feedback reporting a faster wheel is rejected (value out of range) and counted; "
+        "null: 10 × the fastest wheel speed the velocity bounds allow, 10 (√(kc2[0]² + kc2[1]²) + L kc2[2]) / r",
+        "rad/s", gt=0)
 
     def drives(self) -> ODriveDrivesConfig | DJIDrivesConfig:
         """The sub-section of the selected protocol."""
@@ -301,6 +317,14 @@ class HILConfig:
 
 
 @dataclass(frozen=True)
+class LimitsConfig:
+    """What a run may ask of the machine (checked by check-config and before every run allocates)."""
+
+    memory_mb: int = param(4096, "largest memory a run may plan to use (estimate: firmware_py.resources); the "
+                           "machine's available memory is checked as well", "MiB", ge=16)
+
+
+@dataclass(frozen=True)
 class Config:
     """Root of the configuration file."""
 
@@ -318,6 +342,7 @@ class Config:
     estimator: EstimatorConfig = section(EstimatorConfig)
     hil: HILConfig = section(HILConfig)
     safety: SafetyConfig = section(SafetyConfig)
+    limits: LimitsConfig = section(LimitsConfig)
     source: str = field(default="<defaults>", metadata={"doc": "where the config came from", "internal": True})
 
 
@@ -401,6 +426,22 @@ def warnings_for(cfg: Config) -> list[str]:
     return out
 
 
+def wheel_speed_limit(cfg: Config) -> float:
+    """Plausibility limit on a reported wheel speed [rad/s]: ``motors.max_wheel_speed``, or by default
+    :data:`WHEEL_SPEED_HEADROOM` × the fastest wheel speed the velocity bounds allow.
+
+    A wheel's speed is (−sin(θ+aᵢ) vx + cos(θ+aᵢ) vy + L ω) / r (CONTROL.md §1), at most
+    (√(vx² + vy²) + L |ω|) / r; with |vx|, |vy|, |ω| < kc2 that is (√(kc2[0]² + kc2[1]²) + L kc2[2]) / r
+    (4.65 rad/s for the defaults). Ten times that leaves room for a slipping or lifted wheel (the safety
+    supervisor stops the robot long before) and still rejects what no drive can report (2e39 rad/s).
+    """
+    if cfg.motors.max_wheel_speed is not None:
+        return cfg.motors.max_wheel_speed
+    kc2 = cfg.constraints.kc2
+    r, L = cfg.robot.r, cfg.robot.L
+    return WHEEL_SPEED_HEADROOM * (math.hypot(kc2[0], kc2[1]) + L * kc2[2]) / r
+
+
 def feasibility_problems(cfg: Config) -> list[str]:
     """Public name of the CONTROL.md §3 checks."""
     return _feasibility(cfg)
@@ -411,11 +452,11 @@ def parse_config(data: Any, source: str = "<mapping>") -> Config:
     problems: list[str] = []
     cfg = parse_section(Config, data, "", problems)
     if problems or cfg is None:
-        raise ConfigError(problems or ["the top level: invalid configuration"])
+        raise ConfigError(problems or ["the top level: invalid configuration"], source=source)
     cfg = _replace_source(cfg, source)
     problems = _feasibility(cfg)
     if problems:
-        raise ConfigError(problems)
+        raise ConfigError(problems, source=source)
     return cfg
 
 

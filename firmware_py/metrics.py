@@ -13,6 +13,8 @@ from typing import Any
 
 import numpy as np
 
+from firmware_py.results import atomic_open
+
 #: the columns every trace.csv starts with (SYSTEM.md contract)
 TRACE_COLUMNS = (
     "t", "x", "y", "theta", "vx", "vy", "omega", "x_d", "y_d", "theta_d",
@@ -74,7 +76,10 @@ def _f(x: float) -> float | None:
 
 
 def write_metrics(path: Path, metrics: dict[str, Any]) -> None:
-    path.write_text(json.dumps(metrics, indent=2, allow_nan=False) + "\n", encoding="utf-8")
+    """Write metrics.json atomically (complete or absent; :mod:`firmware_py.results`)."""
+    text = json.dumps(metrics, indent=2, allow_nan=False) + "\n"
+    with atomic_open(path) as fh:
+        fh.write(text)
 
 
 def write_trace(path: Path, columns: Sequence[str], data: np.ndarray) -> None:
@@ -82,7 +87,7 @@ def write_trace(path: Path, columns: Sequence[str], data: np.ndarray) -> None:
     assert data.ndim == 2 and data.shape[1] == len(columns)
     assert tuple(columns[: len(TRACE_COLUMNS)]) == TRACE_COLUMNS
     fmt = ",".join(["%.9g"] * len(columns))
-    with path.open("w", encoding="utf-8", newline="") as fh:
+    with atomic_open(path, newline="") as fh:  # complete or absent (firmware_py.results)
         fh.write(",".join(columns) + "\n")
         fh.write("\n".join(fmt % tuple(row) for row in data.tolist()))
         fh.write("\n")

@@ -16,6 +16,7 @@ from __future__ import annotations
 import dataclasses
 import difflib
 import math
+import re
 import types
 import typing
 from collections.abc import Callable, Iterator
@@ -27,10 +28,16 @@ Vec3 = tuple[float, float, float]
 
 
 class ConfigError(Exception):
-    """Invalid configuration: one line per problem, each naming the key path."""
+    """Invalid configuration: one line per problem, each naming the key path.
 
-    def __init__(self, problems: list[str]) -> None:
+    ``kind`` says what was invalid (``configuration``, ``fault file``…) and ``source`` which file, so that the
+    command line heads the problems with the right name.
+    """
+
+    def __init__(self, problems: list[str], kind: str = "configuration", source: str | None = None) -> None:
         self.problems = list(problems)
+        self.kind = kind
+        self.source = source
         super().__init__("\n".join(self.problems))
 
 
@@ -86,9 +93,11 @@ def _is_number(v: Any) -> bool:
     return isinstance(v, (int, float)) and not isinstance(v, bool)
 
 
-def _check_bounds(path: str, v: float, meta: dict[str, Any], problems: list[str]) -> None:
+def _check_bounds(path: str, v: float, meta: dict[str, Any], problems: list[str], given: Any = None) -> None:
+    """Append a problem per bound ``v`` breaks; ``given`` is the value as written (an integer stays one)."""
+    shown = v if given is None else given
     if not math.isfinite(v):
-        problems.append(f"{path}: must be a finite number, got {v!r}")
+        problems.append(f"{path}: must be a finite number, got {shown!r}")
         return
     for key, ok, word in (
         ("gt", lambda b: v > b, ">"),
@@ -98,7 +107,7 @@ def _check_bounds(path: str, v: float, meta: dict[str, Any], problems: list[str]
     ):
         b = meta.get(key)
         if b is not None and not ok(b):
-            problems.append(f"{path}: must be {word} {b:g}, got {v!r}")
+            problems.append(f"{path}: must be {word} {b:g}, got {shown!r}")
 
 
 def _convert(path: str, value: Any, tp: Any, meta: dict[str, Any], problems: list[str]) -> Any:
@@ -124,15 +133,15 @@ def _convert(path: str, value: Any, tp: Any, meta: dict[str, Any], problems: lis
         return _convert_items(path, value, typing.get_args(tp)[0], meta, problems)
     if tp is float:
         if not _is_number(value):
-            problems.append(f"{path}: expected a number, got {value!r}")
+            problems.append(f"{path}: expected a number, got {value!r}{_number_hint(value)}")
             return None
-        _check_bounds(path, float(value), meta, problems)
+        _check_bounds(path, float(value), meta, problems, value)
         return float(value)
     if tp is int:
         if not isinstance(value, int) or isinstance(value, bool):
-            problems.append(f"{path}: expected an integer, got {value!r}")
+            problems.append(f"{path}: expected an integer, got {value!r}{_number_hint(value)}")
             return None
-        _check_bounds(path, float(value), meta, problems)
+        _check_bounds(path, float(value), meta, problems, value)
         return value
     if tp is bool:
         if not isinstance(value, bool):
@@ -156,6 +165,26 @@ def _convert(path: str, value: Any, tp: Any, meta: dict[str, Any], problems: lis
     raise AssertionError(f"schema type not supported: {tp!r} at {path}")
 
 
+#: YAML 1.1 (PyYAML) floats need a dot and a signed exponent: ``1e-3`` and ``1.0e3`` are strings there
+_EXPONENT_FORM = re.compile(r"([-+]?)(\d*)(?:\.(\d*))?[eE]([-+]?)(\d+)")
+
+
+def _number_hint(value: Any) -> str:
+    """A hint for a string that was meant as a number (YAML 1.1 reads ``1e-3`` as a string)."""
+    if not isinstance(value, str):
+        return ""
+    text = value.strip()
+    m = _EXPONENT_FORM.fullmatch(text)
+    if m and (m.group(2) or m.group(3)):
+        sign, whole, frac, esign, exp = m.groups()
+        return (f" (YAML 1.1 reads {text} as a string: write {sign}{whole or '0'}.{frac or '0'}e{esign or '+'}{exp})")
+    try:
+        float(text)
+    except ValueError:
+        return ""
+    return " (a string, not a number: write the number without quotes)"
+
+
 def _convert_items(path: str, items: list[Any], elem: Any, meta: dict[str, Any], problems: list[str]) -> Any:
     """Each element of a list as a scalar of type ``elem`` (same checks, indexed key paths)."""
     out = []
@@ -167,27 +196,151 @@ def _convert_items(path: str, items: list[Any], elem: Any, meta: dict[str, Any],
     return tuple(out)
 
 
-def read_yaml_mapping(path: Path, what: str = "config file") -> dict[str, Any]:
-    """Read a YAML file whose top level is a mapping; ConfigError (naming the file, line and column) otherwise."""
+#: Limits of the one YAML reader (configs and fault files are a few KiB; config/paper.yaml is 3 KiB): a larger
+#: file, deeper nesting or more alias expansion is not a configuration but a mistake or an attack (an alias
+#: "billion laughs" bomb expands 9 aliases of 9 into 9⁹ nodes; 10⁵ nested brackets overflow the parser's stack).
+MAX_YAML_BYTES = 1 << 20
+#: deepest nesting of mappings and sequences (a config is 3 levels deep)
+MAX_YAML_DEPTH = 32
+#: aliases (``*name``) in one file
+MAX_YAML_ALIASES = 256
+#: nodes after expanding every alias (a full config has about 300)
+MAX_YAML_NODES = 100_000
+
+
+def yaml_loader() -> type:
+    """libyaml's C safe loader where PyYAML was built with it (≈ 10× faster), else the pure-Python one."""
     import yaml
 
+    return getattr(yaml, "CSafeLoader", yaml.SafeLoader)  # type: ignore[no-any-return]
+
+
+def read_yaml_mapping(path: Path, what: str = "config file") -> dict[str, Any]:
+    """Read a YAML file whose top level is a mapping; ConfigError (naming the file, line and column) otherwise.
+
+    The one reader of configs and fault files. Beyond YAML syntax it rejects: a file over
+    :data:`MAX_YAML_BYTES`, nesting deeper than :data:`MAX_YAML_DEPTH`, more than :data:`MAX_YAML_ALIASES`
+    aliases or :data:`MAX_YAML_NODES` nodes once they are expanded, recursive aliases, a key given twice in
+    one mapping (PyYAML would keep the last without a word), and an empty file (it would silently mean every
+    default; write ``{}`` to mean that).
+    """
+    import yaml
+
+    path = Path(path)
+
+    kind = "configuration" if what == "config file" else what
+
+    def error(problem: str) -> ConfigError:
+        return ConfigError([f"{path}: {problem}"], kind=kind, source=str(path))
+
     try:
-        text = path.read_text(encoding="utf-8")
-    except (OSError, UnicodeDecodeError) as e:
-        why = getattr(e, "strerror", None) or str(e)
-        raise ConfigError([f"{path}: cannot read the {what} ({why})"]) from None
+        with path.open("rb") as fh:
+            raw = fh.read(MAX_YAML_BYTES + 1)
+    except OSError as e:
+        raise error(f"cannot read the {what} ({e.strerror or e})") from None
+    if len(raw) > MAX_YAML_BYTES:
+        raise error(f"the {what} is larger than {MAX_YAML_BYTES // 1024} KiB (firmware_py.schema.MAX_YAML_BYTES); "
+                    "is it the right file?")
     try:
-        data = yaml.safe_load(text)
+        text = raw.decode("utf-8")
+    except UnicodeDecodeError as e:
+        raise error(f"cannot read the {what} (not UTF-8 text: {e.reason} at byte {e.start})") from None
+    loader_cls = yaml_loader()
+    try:
+        _scan_events(text, loader_cls)
+        loader = loader_cls(text)
+        try:
+            node = loader.get_single_node()
+            if node is not None:
+                _check_nodes(node)
+                data = loader.construct_document(node)
+        finally:
+            loader.dispose()
+    except _YAMLLimitError as e:
+        raise error(str(e)) from None
     except yaml.YAMLError as e:
         mark = getattr(e, "problem_mark", None)
         where = f" at line {mark.line + 1}, column {mark.column + 1}" if mark is not None else ""
         problem = getattr(e, "problem", None) or str(e).splitlines()[0]
-        raise ConfigError([f"{path}: malformed YAML{where}: {problem}"]) from None
-    if data is None:
-        data = {}
+        raise error(f"malformed YAML{where}: {problem}") from None
+    except (ValueError, OverflowError, RecursionError) as e:  # e.g. an integer of more than 4300 digits
+        raise error(f"malformed YAML: {str(e).splitlines()[0] if str(e) else type(e).__name__}") from None
+    if node is None or data is None:
+        raise error(f"the {what} is empty: it would silently mean every default; write the keys to set, "
+                    "or `{}` if every default is meant")
     if not isinstance(data, dict):
-        raise ConfigError([f"{path}: the top level must be a mapping of sections, got {type(data).__name__}"])
+        raise error(f"the top level must be a mapping of sections, got {type(data).__name__}")
     return data
+
+
+class _YAMLLimitError(Exception):
+    """A YAML file over one of the reader's limits (the message says which, and where)."""
+
+
+def _scan_events(text: str, loader_cls: type) -> None:
+    """Depth and alias limits from the parser's events, before any node is composed (the composer recurses)."""
+    import yaml
+
+    depth = 0
+    aliases = 0
+    for ev in yaml.parse(text, Loader=loader_cls):
+        if isinstance(ev, (yaml.MappingStartEvent, yaml.SequenceStartEvent)):
+            depth += 1
+            if depth > MAX_YAML_DEPTH:
+                line = ev.start_mark.line + 1 if ev.start_mark is not None else "?"
+                raise _YAMLLimitError(f"nesting deeper than {MAX_YAML_DEPTH} levels at line {line} "
+                                 "(firmware_py.schema.MAX_YAML_DEPTH)")
+        elif isinstance(ev, (yaml.MappingEndEvent, yaml.SequenceEndEvent)):
+            depth -= 1
+        elif isinstance(ev, yaml.AliasEvent):
+            aliases += 1
+            if aliases > MAX_YAML_ALIASES:
+                line = ev.start_mark.line + 1 if ev.start_mark is not None else "?"
+                raise _YAMLLimitError(f"more than {MAX_YAML_ALIASES} aliases (line {line}; "
+                                 "firmware_py.schema.MAX_YAML_ALIASES)")
+
+
+def _check_nodes(root: Any) -> None:
+    """Expanded node count (aliases counted as often as they are used), recursive aliases, duplicated keys."""
+    import yaml
+
+    size: dict[int, int] = {}  # id(node) -> nodes under it, aliases expanded (memoised: a DAG is linear)
+    on_path: set[int] = set()
+
+    def visit(node: Any, where: str) -> int:
+        key = id(node)
+        if key in size:
+            return size[key]
+        if key in on_path:
+            line = node.start_mark.line + 1 if node.start_mark is not None else "?"
+            raise _YAMLLimitError(f"{where or 'the top level'}: a recursive alias (an anchor used inside itself, "
+                             f"line {line})")
+        on_path.add(key)
+        n = 1
+        if isinstance(node, yaml.MappingNode):
+            seen: dict[tuple[str, str], Any] = {}
+            for k, v in node.value:
+                if isinstance(k, yaml.ScalarNode) and k.tag != "tag:yaml.org,2002:merge":
+                    ident = (k.tag, k.value)
+                    if ident in seen:
+                        first = seen[ident].start_mark
+                        raise _YAMLLimitError(
+                            f"{_join(where, k.value)}: key given twice (line {first.line + 1} and line "
+                            f"{k.start_mark.line + 1}); remove one (YAML would silently keep the last)")
+                    seen[ident] = k
+                n += visit(k, where) + visit(v, _join(where, str(k.value)) if isinstance(k, yaml.ScalarNode)
+                                          else where)
+        elif isinstance(node, yaml.SequenceNode):
+            for i, v in enumerate(node.value):
+                n += visit(v, f"{where}[{i}]")
+        if n > MAX_YAML_NODES:
+            raise _YAMLLimitError(f"{where or 'the top level'}: more than {MAX_YAML_NODES} nodes once aliases are "
+                             "expanded (firmware_py.schema.MAX_YAML_NODES)")
+        on_path.discard(key)
+        size[key] = n
+        return n
+
+    visit(root, "")
 
 
 T = TypeVar("T")
@@ -226,7 +379,8 @@ def parse_section(cls: type[T], data: Any, path: str, problems: list[str]) -> T 
     try:
         return cls(**kwargs)
     except (TypeError, ValueError) as e:  # a section's own __post_init__ check
-        problems.append(f"{where}: {e}")
+        msg = str(e)
+        problems.append(msg if path and msg.startswith(f"{path}.") else f"{where}: {msg}")
         return None
 
 

@@ -248,9 +248,9 @@ def parse_faults(data: Any, source: str = "<mapping>") -> FaultConfig:
     try:
         cfg = parse_section(FaultConfig, data, "", problems)
     except (OverflowError, ValueError, TypeError) as e:  # e.g. an integer too large for a float bound check
-        raise ConfigError([f"{source}: invalid value ({e})"]) from None
+        raise ConfigError([f"{source}: invalid value ({e})"], kind="fault file", source=source) from None
     if problems or cfg is None:
-        raise ConfigError(problems or [f"{source}: invalid fault scenario"])
+        raise ConfigError(problems or [f"{source}: invalid fault scenario"], kind="fault file", source=source)
     return cfg
 
 
@@ -261,7 +261,7 @@ def load_faults(path: str | Path) -> FaultConfig:
     try:
         return parse_faults(data, str(path))
     except ConfigError as e:
-        raise ConfigError([f"{path}: {p}" for p in e.problems]) from None
+        raise ConfigError([f"{path}: {p}" for p in e.problems], kind="fault file", source=str(path)) from None
 
 
 # --------------------------------------------------------------------------------------------------

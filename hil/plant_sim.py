@@ -18,7 +18,7 @@ import can
 import numpy as np
 
 from drivers.wheel import WheelConfig
-from firmware_py.config import Config
+from firmware_py.config import Config, wheel_speed_limit
 from firmware_py.timing import DeadlineClock
 from hil.emulator import FrameHook, MotorDriverEmulator, get_emulator
 from hil.plant import RigidBodyPlant
@@ -27,9 +27,10 @@ from hil.plant import RigidBodyPlant
 def wheel_configs(cfg: Config) -> list[WheelConfig]:
     """The three drives from the ``motors:`` section (shared by the robot side and the emulator)."""
     d = cfg.motors.drives()
+    vmax = wheel_speed_limit(cfg)  # feedback plausibility (REJECT_VALUE beyond it)
     return [
         WheelConfig(node_id=nid, gear_ratio=d.gear_ratio[i], direction=d.direction[i],
-                    torque_constant=d.torque_constant[i])
+                    torque_constant=d.torque_constant[i], max_speed=vmax)
         for i, nid in enumerate(d.node_ids)
     ]
 

@@ -30,13 +30,14 @@ import yaml
 
 from drivers.bus import open_bus
 from drivers.motor_group import MotorGroup
-from drivers.protocol import frame_bits, get_protocol
+from drivers.protocol import REJECT_REASONS, frame_bits, get_protocol
 from firmware_py.config import Config, feasibility_problems, to_dict
 from firmware_py.controllers import SIGNALS, make_controller
 from firmware_py.controllers.base import N_SIGNALS
 from firmware_py.estimator import StateEstimator, WheelStateEstimator
 from firmware_py.loop import TELEMETRY_COLUMNS, ControlLoop, LoopResult
 from firmware_py.metrics import TRACE_COLUMNS, run_metrics, write_metrics, write_trace
+from firmware_py.results import CanLog, atomic_open, clear_outputs
 from firmware_py.safety import SafetySupervisor, install_signal_handlers
 from firmware_py.timing import realtime_setup, realtime_teardown
 from hil.errors import HILSetupError
@@ -133,7 +134,7 @@ def run_hil(cfg: Config, o: HILOptions) -> tuple[dict[str, Any], int]:
         robot_bus = stack.enter_context(open_bus(cfg.bus.interface, channel, **bus_kw))
         log_bus = stack.enter_context(open_bus(cfg.bus.interface, channel, **bus_kw))
         log_path = out / f"can.{o.log_format}"
-        writer = _OneBusLog(can.Logger(str(log_path)))
+        writer = CanLog(log_path)  # streamed under can.partial.*, renamed when closed (firmware_py.results)
         notifier = can.Notifier(log_bus, [writer], timeout=0.05)
         stack.callback(_stop_logging, notifier, writer)
 
@@ -153,7 +154,8 @@ def run_hil(cfg: Config, o: HILOptions) -> tuple[dict[str, Any], int]:
                 faults.attach(plant)
         else:
             cfg_path = out / "config.yaml"
-            cfg_path.write_text(yaml.safe_dump(to_dict(cfg), sort_keys=False))
+            with atomic_open(cfg_path) as fh:
+                fh.write(yaml.safe_dump(to_dict(cfg), sort_keys=False))
             cmd = _plant_command(cfg_path, cfg, o, plant_log, duration, port)
             proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=open(out / "plant.stderr", "wb"))
             stack.callback(_end_process, proc)
@@ -229,14 +231,18 @@ def run_hil(cfg: Config, o: HILOptions) -> tuple[dict[str, Any], int]:
         metrics, table = _outputs(cfg, o, ctrl.name, res, true_hist, group, wall, safety)
         if faults is not None:
             metrics["faults"] = faults.summary()
+        metrics["can"]["log_error"] = writer.error  # None: the CAN log is complete
+        ours = ([log_path] if writer.error is None else []) + (
+            [cfg_path, plant_log, out / "plant.stderr"] if proc is not None else [])
+        clear_outputs(out, keep=ours)  # an earlier run's files never sit beside this run's
         write_metrics(out / "metrics.json", metrics)
         write_trace(out / "trace.csv", TRACE_COLUMNS + EXTRA_COLUMNS + EST_COLUMNS, table)
     if o.figures:
         from tools import figures
 
         figures.plot_dir(out, cfg)
-    # 0: the run completed; 1: a safety stop (or SIGINT/SIGTERM) ended it early
-    return metrics, (0 if safety.stop_reason == "completed" else 1)
+    # 0: the run completed; 1: a safety stop (or SIGINT/SIGTERM) ended it early, or the CAN log is incomplete
+    return metrics, (0 if safety.stop_reason == "completed" and writer.error is None else 1)
 
 
 EST_COLUMNS = ("est_x", "est_y", "est_theta", "est_vx", "est_vy", "est_omega")
@@ -277,25 +283,6 @@ def _wait_ready(group: MotorGroup, timeout: float, proc: subprocess.Popen[bytes]
     return False
 
 
-class _OneBusLog(can.Listener):
-    """The CAN log of the one bus of a run: frames go to python-can's writer with ``channel`` cleared.
-
-    python-can's BLF/ASC writers turn a channel *name*'s trailing digits into the channel number
-    (``omr-hil-99999`` → 99999), which overflows BLF's u16 field and kills the listener thread; the log of a
-    single bus needs no channel number, the writer's default (1) is used.
-    """
-
-    def __init__(self, writer: can.Listener) -> None:
-        self.writer = writer
-
-    def on_message_received(self, msg: can.Message) -> None:
-        msg.channel = None  # this listener's own copy of the frame (each bus receives its own)
-        self.writer.on_message_received(msg)
-
-    def stop(self) -> None:
-        self.writer.stop()
-
-
 def _start_hub(port: int) -> tuple[subprocess.Popen[bytes], int]:
     """Start ``python -m hil.socketcand_hub`` on 127.0.0.1 and return it with the port it listens on."""
     proc = subprocess.Popen([sys.executable, "-m", "hil.socketcand_hub", "--host", "127.0.0.1", "--port", str(port)],
@@ -308,12 +295,14 @@ def _start_hub(port: int) -> tuple[subprocess.Popen[bytes], int]:
     return proc, int(line.rsplit(":", 1)[1])
 
 
-def _stop_logging(notifier: can.Notifier, writer: can.Listener) -> None:
-    """Stop the CAN log once (idempotent: called on the normal path and again on every exit path)."""
+def _stop_logging(notifier: can.Notifier, writer: CanLog) -> None:
+    """Stop the CAN log once (idempotent: called on the normal path and again on every exit path): the
+    writer is flushed and closed, and the log renamed into place (a failed log keeps its reason)."""
     if getattr(writer, "_omr_stopped", False):
         return
-    notifier.stop()  # also stops (flushes, closes) the writer
     writer._omr_stopped = True  # type: ignore[attr-defined]
+    notifier.stop()  # also stops (flushes, closes) the writer
+    writer.close()
 
 
 def _end_process(proc: subprocess.Popen[bytes]) -> None:
@@ -370,6 +359,7 @@ def _outputs(cfg: Config, o: HILOptions, name: str, res: LoopResult, hist: np.nd
     bits = frame_bits(8)
     m["can"] = {
         "tx": group.tx, "rx": group.rx, "dropped": group.dropped, "rejected": group.rejected,
+        "rejected_by_reason": {REJECT_REASONS[k]: n for k, n in enumerate(group.reject_counts) if k and n},
         "bus_load": (group.tx + group.rx) * bits / (cfg.bus.bitrate * dur),
         "protocol": cfg.motors.protocol, "interface": cfg.bus.interface,
         "kernel_filters": group.kernel_filters,

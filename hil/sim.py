@@ -6,6 +6,7 @@ logged in memory (metrics use every step); ``trace.csv`` keeps every ``sim.trace
 
 from __future__ import annotations
 
+import threading
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -71,20 +72,32 @@ def true_drift(cfg: Config, t: np.ndarray, x1: np.ndarray, x2: np.ndarray) -> np
     return out
 
 
-def simulate(cfg: Config, controller: str | Controller, duration: float | None = None) -> SimResult:
-    """Run one controller on the plant for ``duration`` (default: ``sim.horizon``)."""
+def simulate(cfg: Config, controller: str | Controller, duration: float | None = None,
+             stop: threading.Event | None = None) -> SimResult:
+    """Run one controller on the plant for ``duration`` (default: ``sim.horizon``).
+
+    ``stop``: set (by a signal handler) to end the run early; the steps so far are the result, with
+    ``stopped`` and ``stop_reason`` ``"signal"``.
+    """
     ctrl = make_controller(controller, cfg) if isinstance(controller, str) else controller
     Ts = cfg.sim.Ts
     n = round((duration if duration is not None else cfg.sim.horizon) / Ts)
+    if n < 1:
+        raise ValueError(f"a run of {duration} s is shorter than one control period ({Ts} s)")
     plant = RigidBodyPlant(cfg.plant)
     plant.reset(cfg.initial.x1, cfg.initial.x2)
     log = np.zeros((n, LOG_WIDTH))
     substeps = cfg.plant.substeps
     step, pstep = ctrl.step, plant.step
     x1, x2, sig = plant.x1, plant.x2, ctrl.signals
+    stopped = (stop or threading.Event()).is_set
+    interrupted = False
     w0 = time.perf_counter()
     k = 0
     for k in range(n):
+        if k and stopped():  # (at least one step: a result is never empty)
+            interrupted = True  # the last row written is step k − 1
+            break
         t = k * Ts
         tau = step(t, x1, x2)
         row = log[k]
@@ -96,7 +109,7 @@ def simulate(cfg: Config, controller: str | Controller, duration: float | None =
             break
         pstep(tau, Ts, substeps)
     wall = time.perf_counter() - w0
-    steps = k + 1
+    steps = k if interrupted else k + 1
     log = log[:steps]
     res_t, res_x1, res_x2 = log[:, 0], log[:, 1:4], log[:, 4:7]
     o_tau, o_v, o_xd = SIGNALS["tau"][0] + 7, SIGNALS["v"][0] + 7, SIGNALS["x1d"][0] + 7
@@ -105,11 +118,13 @@ def simulate(cfg: Config, controller: str | Controller, duration: float | None =
         ctrl.name, res_t, res_x1, res_x2, log[:, o_xd : o_xd + 3], log[:, o_tau : o_tau + 3],
         log[:, o_v : o_v + 3], c.kc1, c.kc2, c.tau_min, c.tau_max, Ts,
     )
-    metrics["stopped"] = ctrl.breach
-    metrics["stop_reason"] = ctrl.breach_reason
+    stopped_early = ctrl.breach or interrupted
+    reason = ctrl.breach_reason if ctrl.breach else ("signal" if interrupted else ctrl.breach_reason)
+    metrics["stopped"] = stopped_early
+    metrics["stop_reason"] = reason
     metrics["wall_s"] = wall
     F = true_drift(cfg, res_t, res_x1, res_x2)
-    return SimResult(ctrl.name, log, metrics, ctrl.breach, ctrl.breach_reason, wall, F)
+    return SimResult(ctrl.name, log, metrics, stopped_early, reason, wall, F)
 
 
 #: extra trace columns after the contract's

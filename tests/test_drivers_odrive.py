@@ -158,6 +158,9 @@ def test_get_encoder_estimates(db: cantools.database.can.Database, node: int, po
     p.configure([WheelConfig(node), WheelConfig(node + 8), WheelConfig(node + 16)])
     fb = WheelFeedback(3)
     msg = can.Message(arbitration_id=m.frame_id, is_extended_id=False, data=data, timestamp=12.5)
+    if abs(pos) >= od.POS_LIMIT_REV:  # beyond 2^24 rev a float32 resolves no angle: implausible (issue 10)
+        assert p.decode(msg, fb) == REJECT_VALUE and fb.motion_count[0] == 0
+        return
     assert p.decode(msg, fb) == 0
     assert fb.motor_pos[0] == pos * 2.0 * math.pi and fb.motor_vel[0] == vel * 2.0 * math.pi
     assert fb.stamp[0] == 12.5 and fb.fresh[0] and fb.motion_count[0] == 1

@@ -637,9 +637,14 @@ def test_malformed_yaml_and_wrong_top_level(tmp_path: Path) -> None:
         load_faults(tmp_path / "missing.yaml")
 
 
-def test_empty_file_means_no_faults(tmp_path: Path) -> None:
+def test_empty_file_is_an_error_and_braces_mean_no_faults(tmp_path: Path) -> None:
+    # issue 10: an empty file is more likely the wrong file than a wish for no faults (omit --faults for that)
     p = tmp_path / "none.yaml"
     p.write_text("# nothing\n", encoding="utf-8")
+    with pytest.raises(ConfigError, match="fault file is empty") as e:
+        load_faults(p)
+    assert e.value.kind == "fault file" and e.value.source == str(p)
+    p.write_text("{}  # every default: no faults\n", encoding="utf-8")
     assert load_faults(p) == FaultConfig()
 
 

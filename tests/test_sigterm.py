@@ -36,6 +36,7 @@ import yaml
 
 from drivers import odrive as od
 from firmware_py.config import load_config
+from firmware_py.results import partial_path
 
 ROOT = Path(__file__).resolve().parents[1]
 CONFIG = ROOT / "config" / "hil-odrive-500hz.yaml"
@@ -84,7 +85,8 @@ def _attempt(out: Path, config: Path) -> dict:
     t0 = time.monotonic()
     folder = out / "blf-dsc"
     try:
-        running = _wait_running(proc, folder / "can.blf", t0)
+        # the log is streamed under its partial name and renamed when closed (firmware_py.results)
+        running = _wait_running(proc, partial_path(folder / "can.blf"), t0)
         if not running:
             if proc.poll() is None:
                 raise AssertionError(f"the HIL did not start within 25 s: {stderr.read_text()[-2000:]}")

@@ -4,13 +4,20 @@ for user mistakes."""
 from __future__ import annotations
 
 import argparse
+import contextlib
+import signal
 import sys
-from collections.abc import Sequence
+import threading
+from collections.abc import Iterator, Sequence
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 from drivers.bus import BusOpenError
 from firmware_py.schema import ConfigError
 from hil.errors import HILSetupError
+
+if TYPE_CHECKING:
+    from firmware_py.config import Config
 
 CONTROLLER_NAMES = ("blf-dsc", "quadratic-dsc", "pd")
 
@@ -54,33 +61,103 @@ def _load(path: Path | None):  # -> Config
 
 
 def cmd_sim(a: argparse.Namespace) -> int:
+    from firmware_py.resources import output_bytes
+    from firmware_py.results import OutputFolder, clear_outputs
     from hil.sim import simulate, write_run
 
-    if a.duration is not None and not a.duration > 0:
-        raise UsageError(f"--duration: must be > 0 s, got {a.duration:g}")
     cfg = _load(a.config)
     names = CONTROLLER_NAMES if a.controller == "all" else (a.controller,)
-    results = []
-    for name in names:
-        res = simulate(cfg, name, a.duration)
-        folder = write_run(res, a.out, cfg.sim.trace_every)
-        results.append((res, folder))
-    if not a.no_figures:
+    figures_on = not a.no_figures
+    check_run(cfg, "sim", a.duration, controllers=len(names), figures=figures_on)
+    if figures_on:
         from tools import figures
 
-        for res, folder in results:
-            figures.run_figures(cfg, res, folder)
-        if len(results) > 1:
-            figures.comparison_figures(cfg, [r for r, _ in results], a.out)
+        figures._figure_class()  # matplotlib missing: say so now, not after the simulation
+    need = output_bytes(cfg, "sim", a.duration, controllers=len(names), figures=figures_on)
+    results = []
+    stop = threading.Event()
+    with OutputFolder(a.out, need), stop_on_signals(stop) as caught:
+        for name in names:
+            if stop.is_set():
+                break
+            res = simulate(cfg, name, a.duration, stop=stop)
+            if res.stop_reason == "signal":
+                res.metrics["stop_detail"] = caught[0] if caught else "signal"
+            clear_outputs(a.out / res.controller)  # the earlier run's files never sit beside this one's
+            clear_outputs(a.out, ("compare_*.png",))
+            folder = write_run(res, a.out, cfg.sim.trace_every)
+            results.append((res, folder))
+        drawn = []
+        if figures_on:
+            from tools import figures
+
+            for res, folder in results:
+                if stop.is_set():
+                    break
+                figures.run_figures(cfg, res, folder)
+                drawn.append(folder)
+            if len(results) > 1 and not stop.is_set():
+                figures.comparison_figures(cfg, [r for r, _ in results], a.out)
     print(summary_table([r.metrics for r, _ in results]))
     for res, folder in results:
-        print(f"{res.controller}: {folder}/metrics.json, trace.csv" + ("" if a.no_figures else ", *.png"))
-    if not a.no_figures and len(results) > 1:
+        print(f"{res.controller}: {folder}/metrics.json, trace.csv" + (", *.png" if folder in drawn else ""))
+    if figures_on and len(results) > 1 and not stop.is_set():
         print(f"comparison figures: {a.out}/compare_*.png")
+    if caught:
+        done = ", ".join(r.controller for r, _ in results) or "none"
+        print(f"omr sim: interrupted by {caught[0]}: results written so far ({done}) are complete; "
+              "the rest was not run", file=sys.stderr)
+        return 1
     failed = [r for r, _ in results if r.stopped]
     for r in failed:
         print(f"{r.controller}: SAFE STOP at t = {r.t[-1]:.3f} s: {r.stop_reason}", file=sys.stderr)
     return 1 if failed else 0
+
+
+#: the signals that end a run in order (results so far written, exit 1); SIGHUP: the terminal went away
+STOP_SIGNALS = tuple(getattr(signal, n) for n in ("SIGINT", "SIGTERM", "SIGHUP") if hasattr(signal, n))
+
+
+@contextlib.contextmanager
+def stop_on_signals(stop: threading.Event) -> Iterator[list[str]]:
+    """While the block runs, SIGINT/SIGTERM/SIGHUP set ``stop`` (the run ends at its next step) instead of
+    killing the process; yields the list of signal names caught. The previous handlers are restored after."""
+    caught: list[str] = []
+
+    def handler(signum: int, _frame: object) -> None:
+        caught.append(signal.Signals(signum).name)
+        stop.set()
+
+    previous = []
+    try:
+        for s_ in STOP_SIGNALS:
+            previous.append((s_, signal.signal(s_, handler)))
+        yield caught
+    finally:
+        for s_, old in reversed(previous):
+            signal.signal(s_, old if old is not None else signal.SIG_DFL)
+
+
+def check_run(cfg: Config, command: str, duration: float | None, *, controllers: int = 1, figures: bool = True,
+              option: str = "--duration") -> None:
+    """Before a run allocates anything: ``--duration`` is a sane run length and the memory the run needs
+    fits ``limits.memory_mb`` and this machine (UsageError naming the argument, or ConfigError naming the
+    config keys, both exit 2)."""
+    from firmware_py.resources import duration_problem, memory_estimate, memory_problems
+
+    if duration is not None:
+        problem = duration_problem(duration, cfg.sim.Ts, option)
+        if problem:
+            raise UsageError(problem)
+    est = memory_estimate(cfg, command, duration, controllers=controllers, figures=figures)
+    if duration is not None:
+        problems = memory_problems(est, cfg, f"{option} {duration:g} s at sim.Ts = {cfg.sim.Ts:g} s")
+        if problems:
+            raise UsageError("; ".join(problems))
+    else:
+        problems = memory_problems(est, cfg)
+        if problems:
+            raise ConfigError(problems, source=cfg.source)
 
 
 def summary_table(ms: Sequence[dict]) -> str:
@@ -106,8 +183,14 @@ def summary_table(ms: Sequence[dict]) -> str:
 
 def cmd_check_config(a: argparse.Namespace) -> int:
     from firmware_py.config import warnings_for
+    from firmware_py.resources import memory_estimate, memory_problems
 
     cfg = _load(a.file)
+    # what sim / hil / run would fail on before they start: the memory of a run of sim.horizon
+    problems = memory_problems(memory_estimate(cfg, "sim", controllers=len(CONTROLLER_NAMES)), cfg)
+    problems += memory_problems(memory_estimate(cfg, "hil"), cfg)
+    if problems:
+        raise ConfigError(problems, source=str(a.file))
     for w in warnings_for(cfg):
         print(f"warning: {w}")
     print(f"{a.file}: ok")
@@ -131,6 +214,24 @@ def cmd_describe_config(a: argparse.Namespace) -> int:
     return 0
 
 
+#: what to do without kernel SocketCAN, by command (drivers.bus gives the cause; the advice depends on where)
+_NO_SOCKETCAN_ADVICE = {
+    "run": "omr run drives the robot's CAN interface (bus.interface: socketcan, bus.channel e.g. can0): run it on "
+           "the robot computer, whose kernel has CAN support (CONFIG_CAN) and the CAN adapter's driver; to try "
+           "the controller without the robot, use `omr hil` (virtual bus)",
+    "hil": "use --bus virtual or socketcand here, or run the command inside ../shared/tools/vcan-uml/vcan-uml-run "
+           "(a kernel with vcan0)",
+    "plant": "use --bus virtual or socketcand here, or run the command inside ../shared/tools/vcan-uml/vcan-uml-run "
+             "(a kernel with vcan0)",
+}
+
+
+def bus_error_text(cmd: str, e: BusOpenError) -> str:
+    """The bus-open error with advice that fits the command (``omr run`` has no ``--bus`` option)."""
+    advice = _NO_SOCKETCAN_ADVICE.get(cmd) if getattr(e, "kind", "") == "no_socketcan" else None
+    return f"{e.problem}: {advice}" if advice else str(e)
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     """Entry point of the ``omr`` console script."""
     parser = _parser()
@@ -139,20 +240,29 @@ def main(argv: Sequence[str] | None = None) -> int:
 
     handlers = {"sim": cmd_sim, "check-config": cmd_check_config, "describe-config": cmd_describe_config,
                 "plot": cmd_plot, **cli_hil.HANDLERS}
+    from firmware_py.results import OutputError
+
     try:
         return handlers[a.cmd](a)
     except ConfigError as e:
-        src = getattr(a, "config", None) or getattr(a, "file", None) or "config"
-        print(f"omr: invalid configuration ({src}):", file=sys.stderr)
+        src = e.source or getattr(a, "config", None) or getattr(a, "file", None) or "the embedded default"
+        print(f"omr: invalid {e.kind} ({src}):", file=sys.stderr)
         for line in e.problems:
             print(f"  {line}", file=sys.stderr)
         return 2
     except UsageError as e:
         print(f"omr: {e}", file=sys.stderr)
         return 2
-    except BusOpenError as e:  # the bus named by config/arguments cannot be opened: say how to fix it
+    except OutputError as e:  # --out unusable (2, before the run) or results not written (1: full disk…)
         print(f"omr {a.cmd}: {e}", file=sys.stderr)
+        return e.exit_code
+    except BusOpenError as e:  # the bus named by config/arguments cannot be opened: say how to fix it
+        print(f"omr {a.cmd}: {bus_error_text(a.cmd, e)}", file=sys.stderr)
         return 2
+    except MemoryError:
+        print(f"omr {a.cmd}: out of memory (the estimate of firmware_py.resources was too low: please report "
+              "it with the config)", file=sys.stderr)
+        return 1
     except HILSetupError as e:  # drives absent / not ready: the run could not start
         print(f"omr {a.cmd}: {e}", file=sys.stderr)
         return 1

@@ -4,8 +4,14 @@ from __future__ import annotations
 
 import argparse
 import json
+import sys
+from dataclasses import replace
 from pathlib import Path
 from typing import Any
+
+from firmware_py.config import Config
+from firmware_py.resources import PLANT_MAX_S, duration_problem, output_bytes
+from tools.cli import UsageError, check_run
 
 BUSES = ("virtual", "socketcand", "socketcan")
 PROTOCOLS = ("odrive", "dji")
@@ -46,11 +52,9 @@ def add_parsers(sub: Any) -> None:
     r.add_argument("--out", type=Path, default=Path("out/run"))
 
 
-def _duration(v: float | None) -> None:
-    from tools.cli import UsageError
-
-    if v is not None and not v > 0:
-        raise UsageError(f"--duration: must be > 0 s, got {v:g}")
+def _with_clock(cfg: Config, clock: str | None) -> Config:
+    """The config as the run will see it with ``--clock`` (the memory of a realtime plant differs)."""
+    return replace(cfg, loop=replace(cfg.loop, clock=clock)) if clock else cfg
 
 
 def _check_faults(path: Path | None) -> None:
@@ -65,13 +69,18 @@ def cmd_hil(a: argparse.Namespace) -> int:
     from hil.runner import HILOptions, run_hil
     from tools.cli import summary_table
 
-    _duration(a.duration)
     cfg = load_config(a.config)
     _check_faults(a.faults)
+    run_cfg = _with_clock(cfg, a.clock)
+    check_run(run_cfg, "hil", a.duration, figures=not a.no_figures)
+    need = output_bytes(run_cfg, "hil", a.duration, figures=not a.no_figures, log_format=a.log_format)
     o = HILOptions(controller=a.controller, bus=a.bus, channel=a.channel, protocol=a.protocol, clock=a.clock,
                    duration=a.duration, faults=a.faults, out=a.out, figures=not a.no_figures,
                    log_format=a.log_format, port=a.port)
-    m, rc = run_hil(cfg, o)
+    from firmware_py.results import OutputFolder
+
+    with OutputFolder(a.out, need):  # checked before the run, locked while it runs
+        m, rc = run_hil(cfg, o)
     print(summary_table([m]))
     lp, cn, es, sf = m["loop"], m["can"], m["estimator"], m["safety"]
     print(f"loop: {lp['clock']} {lp['rate_hz']:.0f} Hz, {lp['deadline_misses']} deadline misses, "
@@ -86,7 +95,11 @@ def cmd_hil(a: argparse.Namespace) -> int:
           + " mm/s, mrad/s")
     print(f"safety: {sf['state']} ({sf['stop_reason']})")
     folder = a.out / a.controller
-    print(f"results: {folder}/metrics.json, trace.csv, can.{a.log_format}" + ("" if a.no_figures else ", *.png"))
+    log_error = cn.get("log_error")
+    print(f"results: {folder}/metrics.json, trace.csv" + ("" if log_error else f", can.{a.log_format}")
+          + ("" if a.no_figures else ", *.png"))
+    if log_error:
+        print(f"omr hil: {log_error}", file=sys.stderr)
     return rc
 
 
@@ -94,8 +107,10 @@ def cmd_plant(a: argparse.Namespace) -> int:
     from firmware_py.config import load_config
     from hil.plant_process import run_plant
 
-    _duration(a.duration)
     cfg = load_config(a.config)
+    problem = duration_problem(a.duration, cfg.sim.Ts, maximum=PLANT_MAX_S)  # a stop timer, not a run length
+    if problem:
+        raise UsageError(problem)
     _check_faults(a.faults)
     return run_plant(cfg, a.bus, a.channel, a.protocol or cfg.motors.protocol, a.clock, a.duration, a.faults,
                      a.log, a.port)
@@ -105,10 +120,17 @@ def cmd_run(a: argparse.Namespace) -> int:
     from firmware_py.config import load_config
     from hil.runner import run_robot
 
-    _duration(a.duration)
     cfg = load_config(a.config)
-    m, rc = run_robot(cfg, a.controller, a.duration, a.out)
+    run_cfg = _with_clock(cfg, "realtime")
+    check_run(run_cfg, "run", a.duration, figures=False)
+    need = output_bytes(run_cfg, "run", a.duration, figures=False, log_format="blf")
+    from firmware_py.results import OutputFolder
+
+    with OutputFolder(a.out, need):  # checked before the drives are touched, locked while it runs
+        m, rc = run_robot(cfg, a.controller, a.duration, a.out)
     print(json.dumps(m["safety"]))
+    if m["can"].get("log_error"):
+        print(f"omr run: {m['can']['log_error']}", file=sys.stderr)
     return rc
 
 

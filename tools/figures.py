@@ -22,6 +22,7 @@ from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
+from firmware_py.results import atomic_open, write_atomic
 from tools.cli import UsageError
 
 if TYPE_CHECKING:
@@ -124,7 +125,8 @@ class Bounds:
 
     def write(self, path: Path, **extra: Any) -> None:
         data = {**extra, **{k: list(v) for k, v in asdict(self).items()}}
-        path.write_text(json.dumps(data, indent=2) + "\n", encoding="utf-8")
+        with atomic_open(path) as fh:
+            fh.write(json.dumps(data, indent=2) + "\n")
 
 
 def _vec3(v: Any) -> tuple[float, float, float]:
@@ -248,7 +250,7 @@ def _save(fig: Figure, path: Path) -> Path:
     from matplotlib.backends.backend_agg import FigureCanvasAgg
 
     FigureCanvasAgg(fig)
-    fig.savefig(path, dpi=DPI)
+    write_atomic(path, lambda tmp: fig.savefig(tmp, dpi=DPI, format=path.suffix.lstrip(".") or "png"))
     fig.clear()  # no pyplot registry to close from; drop the artists now
     return path
 
