@@ -55,6 +55,8 @@ LOOP_STATS_PER_STEP = 3 * _F8 + 1
 # ---- the HIL plant's record of the true state: a tuple of 10 floats per integration step (about 330 B) and
 # its array (80 B); a realtime plant may integrate twice per cycle (whole periods and the remainder)
 PLANT_HISTORY_PER_STEP = 448
+#: buses, CAN-log writer buffers, controller, estimator, emulator: independent of the run's length
+LOOP_FIXED_BYTES = 4 << 20
 # ---- figures (matplotlib, Agg): the canvases and artists of the largest figure, independent of the run length
 FIGURES_BYTES = 128 << 20
 #: the interpreter with numpy, python-can, filterpy imported (resident, not part of a run's estimate)
@@ -115,6 +117,7 @@ def memory_estimate(cfg: Config, command: str, duration: float | None = None, *,
         est.parts["metrics and trace"] = float(SIM_TRANSIENT_PER_STEP) * n
     elif command in ("hil", "run"):
         rows = cfg.loop.telemetry_rows
+        est.parts["set-up"] = float(LOOP_FIXED_BYTES)
         est.parts["telemetry ring"] = float(RING_BYTES_PER_ROW) * rows
         est.parts["outputs"] = float(LOOP_OUTPUT_PER_ROW) * min(rows, n)
         est.parts["loop timing"] = float(LOOP_STATS_PER_STEP) * (n + cfg.safety.stop_cycles + 16)
@@ -151,7 +154,7 @@ def _size(n: float) -> str:
 #: the config key that sizes each part of an estimate (a problem line names the key of its largest part)
 _PART_KEYS = {"log": "sim.horizon", "metrics and trace": "sim.horizon", "telemetry ring": "loop.telemetry_rows",
               "outputs": "loop.telemetry_rows", "loop timing": "sim.horizon", "plant record": "sim.horizon",
-              "figures": "sim.horizon"}
+              "figures": "sim.horizon", "set-up": "sim.horizon"}
 
 
 def memory_problems(est: MemoryEstimate, cfg: Config, argument: str | None = None,

@@ -12,11 +12,12 @@ from collections.abc import Iterator, Sequence
 from pathlib import Path
 from typing import TYPE_CHECKING
 
-from drivers.bus import BusOpenError
+# imported lazily: main() installs its signal handlers within moments of the start (drivers/ alone imports
+# python-can, ~0.15 s), and `omr describe-config` needs none of it
 from firmware_py.schema import ConfigError
-from hil.errors import HILSetupError
 
 if TYPE_CHECKING:
+    from drivers.bus import BusOpenError
     from firmware_py.config import Config
 
 CONTROLLER_NAMES = ("blf-dsc", "quadratic-dsc", "pd")
@@ -232,15 +233,35 @@ def bus_error_text(cmd: str, e: BusOpenError) -> str:
     return f"{e.problem}: {advice}" if advice else str(e)
 
 
+def _interrupt(signum: int, _frame: object) -> None:
+    raise KeyboardInterrupt(signal.Signals(signum).name)
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     """Entry point of the ``omr`` console script."""
+    # outside a run's own handlers (set-up, printing), SIGTERM and SIGHUP end the command as Ctrl-C does: the
+    # stack unwinds (partial files removed, buses closed) and the exit code is 1, not death by the signal
+    previous = [(s_, signal.signal(s_, _interrupt)) for s_ in STOP_SIGNALS if s_ != signal.SIGINT]
+    try:
+        return _main(argv)
+    except KeyboardInterrupt as e:  # while the command line was being read
+        print(f"omr: interrupted{f' by {e}' if str(e) else ''}", file=sys.stderr)
+        return 1
+    finally:
+        for s_, old in reversed(previous):
+            signal.signal(s_, old if old is not None else signal.SIG_DFL)
+
+
+def _main(argv: Sequence[str] | None) -> int:
     parser = _parser()
     a = parser.parse_args(argv)  # bad arguments: argparse prints usage and exits 2
     from tools import cli_hil
 
     handlers = {"sim": cmd_sim, "check-config": cmd_check_config, "describe-config": cmd_describe_config,
                 "plot": cmd_plot, **cli_hil.HANDLERS}
+    from drivers.bus import BusOpenError
     from firmware_py.results import OutputError
+    from hil.errors import HILSetupError
 
     try:
         return handlers[a.cmd](a)
@@ -266,8 +287,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     except HILSetupError as e:  # drives absent / not ready: the run could not start
         print(f"omr {a.cmd}: {e}", file=sys.stderr)
         return 1
-    except KeyboardInterrupt:
-        print("omr: interrupted", file=sys.stderr)
+    except KeyboardInterrupt as e:
+        print(f"omr: interrupted{f' by {e}' if str(e) else ''}", file=sys.stderr)
         return 1
 
 
