@@ -12,10 +12,8 @@ from collections.abc import Iterator, Sequence
 from pathlib import Path
 from typing import TYPE_CHECKING
 
-# imported lazily: main() installs its signal handlers within moments of the start (drivers/ alone imports
-# python-can, ~0.15 s), and `omr describe-config` needs none of it
-from firmware_py.schema import ConfigError
-
+# everything of the project is imported lazily: main() installs its signal handlers within moments of the
+# start (drivers/ alone imports python-can, ~0.15 s)
 if TYPE_CHECKING:
     from drivers.bus import BusOpenError
     from firmware_py.config import Config
@@ -145,6 +143,7 @@ def check_run(cfg: Config, command: str, duration: float | None, *, controllers:
     fits ``limits.memory_mb`` and this machine (UsageError naming the argument, or ConfigError naming the
     config keys, both exit 2)."""
     from firmware_py.resources import duration_problem, memory_estimate, memory_problems
+    from firmware_py.schema import ConfigError
 
     if duration is not None:
         problem = duration_problem(duration, cfg.sim.Ts, option)
@@ -185,6 +184,7 @@ def summary_table(ms: Sequence[dict]) -> str:
 def cmd_check_config(a: argparse.Namespace) -> int:
     from firmware_py.config import warnings_for
     from firmware_py.resources import memory_estimate, memory_problems
+    from firmware_py.schema import ConfigError
 
     cfg = _load(a.file)
     # what sim / hil / run would fail on before they start: the memory of a run of sim.horizon
@@ -233,23 +233,47 @@ def bus_error_text(cmd: str, e: BusOpenError) -> str:
     return f"{e.problem}: {advice}" if advice else str(e)
 
 
+class Interrupted(KeyboardInterrupt):
+    """SIGINT/SIGTERM/SIGHUP outside a run's own handlers. A subclass, not KeyboardInterrupt itself: CPython
+    marks an *exactly* KeyboardInterrupt exception that crosses C-level code run during an import as unhandled,
+    and then ends the process with SIGINT (exit −2) even after it was caught and reported."""
+
+
+#: signals that interrupted the command (an exception they caused, e.g. numpy turning an interrupted import into
+#: ImportError, is then reported as the interruption it is)
+_interrupted_by: list[str] = []
+
+
 def _interrupt(signum: int, _frame: object) -> None:
-    raise KeyboardInterrupt(signal.Signals(signum).name)
+    _interrupted_by.append(signal.Signals(signum).name)
+    raise Interrupted(_interrupted_by[-1])
 
 
 def main(argv: Sequence[str] | None = None) -> int:
     """Entry point of the ``omr`` console script."""
     # outside a run's own handlers (set-up, printing), SIGTERM and SIGHUP end the command as Ctrl-C does: the
     # stack unwinds (partial files removed, buses closed) and the exit code is 1, not death by the signal
-    previous = [(s_, signal.signal(s_, _interrupt)) for s_ in STOP_SIGNALS if s_ != signal.SIGINT]
+    _interrupted_by.clear()
+    previous = [(s_, signal.signal(s_, _interrupt)) for s_ in STOP_SIGNALS]
     try:
         return _main(argv)
     except KeyboardInterrupt as e:  # while the command line was being read
         print(f"omr: interrupted{f' by {e}' if str(e) else ''}", file=sys.stderr)
         return 1
+    except Exception:
+        if _interrupted_by:  # an exception the interruption caused (e.g. during an import)
+            print(f"omr: interrupted by {_interrupted_by[0]}", file=sys.stderr)
+            return 1
+        raise
     finally:
-        for s_, old in reversed(previous):
-            signal.signal(s_, old if old is not None else signal.SIG_DFL)
+        if argv is None:
+            # the process's own command: the outcome is decided and written, so a signal from here to the exit
+            # is ignored (it would only turn exit 0/1 into death by signal, e.g. -2 from Python's SIGINT exit)
+            for s_ in STOP_SIGNALS:
+                signal.signal(s_, signal.SIG_IGN)
+        else:
+            for s_, old in reversed(previous):
+                signal.signal(s_, old if old is not None else signal.SIG_DFL)
 
 
 def _main(argv: Sequence[str] | None) -> int:
@@ -261,6 +285,7 @@ def _main(argv: Sequence[str] | None) -> int:
                 "plot": cmd_plot, **cli_hil.HANDLERS}
     from drivers.bus import BusOpenError
     from firmware_py.results import OutputError
+    from firmware_py.schema import ConfigError
     from hil.errors import HILSetupError
 
     try:
