@@ -25,6 +25,13 @@ from hypothesis import strategies as st
 from tools.cli import main
 
 ROOT = Path(__file__).resolve().parents[1]
+
+
+def as_from_a_terminal() -> None:
+    """In the child: the default dispositions a command started from a terminal has (the test runner may have
+    been started in the background, where SIGINT is ignored and stays ignored in children; omr respects that)."""
+    for s_ in (signal.SIGINT, signal.SIGTERM, signal.SIGHUP):
+        signal.signal(s_, signal.SIG_DFL)
 #: a signal later than this after the start reaches omr's own handlers (Python starts in ≈ 30 ms; loose for a
 #: loaded machine)
 STARTUP_S = 0.5
@@ -141,7 +148,7 @@ def test_cli_signalled_at_any_moment_leaves_results_complete_or_absent(tmp_path_
     argv = [cmd, "--out", str(out), "--no-figures", "--duration", "20" if cmd == "sim" else "3"]
     argv += ["--controller", controller if cmd == "sim" else ("pd" if controller == "all" else controller)]
     proc = subprocess.Popen([sys.executable, "-m", "firmware_py", *argv], cwd=ROOT, stdout=subprocess.PIPE,
-                            stderr=subprocess.PIPE)
+                            stderr=subprocess.PIPE, preexec_fn=as_from_a_terminal)
     try:
         time.sleep(delay)  # anywhere: during the imports, the checks, the run or the writing of the results
         proc.send_signal(getattr(signal, sig))

@@ -26,6 +26,13 @@ from firmware_py.results import LOCK_NAME, OutputFolder
 from tools.cli import main
 
 ROOT = Path(__file__).resolve().parents[1]
+
+
+def as_from_a_terminal() -> None:
+    """In the child: the default dispositions a command started from a terminal has (the test runner may have
+    been started in the background, where SIGINT is ignored and stays ignored in children; omr respects that)."""
+    for s_ in (signal.SIGINT, signal.SIGTERM, signal.SIGHUP):
+        signal.signal(s_, signal.SIG_DFL)
 SHORT = "sim:\n  horizon: 0.3\n"
 
 
@@ -193,7 +200,7 @@ def test_disk_filled_during_a_sim_on_a_real_tmpfs(capsys, tmp_path: Path, monkey
     try:
         real = hil.sim.simulate
 
-        def simulate_then_fill(*a, **k):  # noqa: ANN002, ANN003, ANN202 - another process fills the disk meanwhile
+        def simulate_then_fill(*a, **k):
             res = real(*a, **k)
             _fill(d)
             return res
@@ -216,7 +223,7 @@ def test_can_log_on_a_disk_filled_during_hil_leaves_complete_metrics(capsys, tmp
     try:
         real = hil.runner.ControlLoop.run
 
-        def fill_then_run(self, duration):  # noqa: ANN001, ANN202 - the disk fills as the loop starts
+        def fill_then_run(self, duration):
             _fill(d, leave=200_000)  # the CAN log (ASC, ≈ 60 B × 6000 frames/s) takes the rest mid-run
             return real(self, duration)
 
@@ -244,7 +251,7 @@ def test_run_without_socketcan_does_not_advise_an_option_it_lacks(capsys, tmp_pa
 
     real = can.Bus
 
-    def no_af_can(*a, **k):  # noqa: ANN002, ANN003, ANN202 - as on a kernel without CONFIG_CAN
+    def no_af_can(*a, **k):
         if k.get("interface") == "socketcan":
             raise OSError(errno.EAFNOSUPPORT, "Address family not supported by protocol")
         return real(*a, **k)
@@ -267,7 +274,8 @@ def test_sim_on_a_signal_exits_1_with_the_results_so_far(tmp_path: Path, sig: st
     out = tmp_path / "o"
     cmd = [sys.executable, "-m", "firmware_py", "sim", "--controller", "blf-dsc", "--no-figures", "--out", str(out),
            "--duration", "600"]  # ≈ 20 s of work: the signal comes long before the end
-    proc = subprocess.Popen(cmd, cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE)
+    proc = subprocess.Popen(cmd, cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+                            preexec_fn=as_from_a_terminal)
     try:
         t0 = time.monotonic()
         while not (out / LOCK_NAME).exists() and time.monotonic() - t0 < 30:  # the folder is locked: running

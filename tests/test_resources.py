@@ -33,7 +33,7 @@ def test_the_estimate_uses_the_widths_the_code_allocates() -> None:
     assert resources.SIM_LOG_WIDTH == LOG_WIDTH
 
 
-def _peak(fn) -> int:  # noqa: ANN001
+def _peak(fn) -> int:
     tracemalloc.start()
     base = tracemalloc.get_traced_memory()[0]
     try:

@@ -237,7 +237,7 @@ def test_can_log_failing_on_a_notifier_thread_keeps_the_reason(tmp_path: Path, m
 
             time.sleep(0.02)
             deadline -= 1
-        assert notifier._readers[0].is_alive()  # the thread goes on; the log stopped  # noqa: SLF001
+        assert notifier._readers[0].is_alive()  # the thread goes on; the log stopped
     finally:
         notifier.stop()
         bus.shutdown()

@@ -8,6 +8,7 @@ must end in a ConfigError naming the file (exit 2 at the command line), quickly.
 
 from __future__ import annotations
 
+import itertools
 import time
 from pathlib import Path
 
@@ -58,7 +59,7 @@ def _bomb(levels: int) -> str:
     # a: 9 leaves; each next level: 9 aliases of the previous one -> 9**(levels + 1) leaves once expanded
     names = [f"l{i}" for i in range(levels + 1)]
     out = [f"{names[0]}: &{names[0]} [x, x, x, x, x, x, x, x, x]"]
-    for prev, cur in zip(names, names[1:]):
+    for prev, cur in itertools.pairwise(names):
         out.append(f"{cur}: &{cur} [" + ", ".join([f"*{prev}"] * 9) + "]")
     out.append(f"sim:\n  horizon: *{names[-1]}")
     return "\n".join(out) + "\n"

@@ -130,7 +130,8 @@ def stop_on_signals(stop: threading.Event) -> Iterator[list[str]]:
     previous = []
     try:
         for s_ in STOP_SIGNALS:
-            previous.append((s_, signal.signal(s_, handler)))
+            if signal.getsignal(s_) is not signal.SIG_IGN:  # ignored by the parent (nohup, `&`): stays so
+                previous.append((s_, signal.signal(s_, handler)))
         yield caught
     finally:
         for s_, old in reversed(previous):
@@ -254,7 +255,9 @@ def main(argv: Sequence[str] | None = None) -> int:
     # outside a run's own handlers (set-up, printing), SIGTERM and SIGHUP end the command as Ctrl-C does: the
     # stack unwinds (partial files removed, buses closed) and the exit code is 1, not death by the signal
     _interrupted_by.clear()
-    previous = [(s_, signal.signal(s_, _interrupt)) for s_ in STOP_SIGNALS]
+    # a signal the parent ignores (SIGHUP under nohup, SIGINT for a background job) stays ignored
+    previous = [(s_, signal.signal(s_, _interrupt)) for s_ in STOP_SIGNALS
+                if signal.getsignal(s_) is not signal.SIG_IGN]
     try:
         return _main(argv)
     except KeyboardInterrupt as e:  # while the command line was being read
@@ -269,7 +272,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         if argv is None:
             # the process's own command: the outcome is decided and written, so a signal from here to the exit
             # is ignored (it would only turn exit 0/1 into death by signal, e.g. -2 from Python's SIGINT exit)
-            for s_ in STOP_SIGNALS:
+            for s_, _old in previous:
                 signal.signal(s_, signal.SIG_IGN)
         else:
             for s_, old in reversed(previous):
