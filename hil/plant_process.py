@@ -6,9 +6,7 @@ under User-Mode Linux where imports are many times slower.
 
 from __future__ import annotations
 
-import os
 import signal
-import tempfile
 import threading
 from pathlib import Path
 from typing import Any
@@ -18,6 +16,7 @@ import numpy as np
 from drivers.bus import open_bus
 from drivers.protocol import get_protocol
 from firmware_py.config import Config
+from firmware_py.results import write_atomic
 from hil.plant_sim import PlantSimulator
 
 
@@ -56,9 +55,7 @@ def run_plant(cfg: Config, bus_kind: str, channel: str, protocol: str, clock: st
                 timer.cancel()
                 if log is not None:
                     hist = np.array(plant.history) if plant.history else np.zeros((0, 10))
-                    tmp = Path(tempfile.mkstemp(dir=log.parent, suffix=".npz")[1])
-                    np.savez(tmp, history=hist)
-                    os.replace(tmp, log)
+                    write_atomic(log, lambda tmp: np.savez(tmp, history=hist))  # complete or absent
     finally:
         for s_, h in old.items():
             signal.signal(s_, h)
