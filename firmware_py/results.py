@@ -207,7 +207,7 @@ class OutputFolder:
             os.close(fd)
             raise self._error(f"another omr run is writing its results here{holder}; wait for it to finish or "
                               "choose another folder") from None
-        except OSError:  # a file system without flock (some network mounts): no lock, say so nowhere fatal
+        except OSError:  # a file system without flock (some network mounts): the run goes on unlocked
             pass
         self._fd = fd
         try:
@@ -257,14 +257,6 @@ def _read_holder(fd: int) -> str:
     except OSError:
         return ""
     return f" ({text})" if text else ""
-
-
-def free_bytes(path: Path) -> int:
-    """Free bytes for an unprivileged writer on the file system of ``path`` (its nearest existing parent)."""
-    p = Path(path).absolute()
-    while not p.exists() and p != p.parent:
-        p = p.parent
-    return _free_bytes(p)
 
 
 class CanLog(can.Listener):
