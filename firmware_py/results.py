@@ -46,7 +46,7 @@ PARTIAL_TAG = "partial"
 LOCK_NAME = ".omr.lock"
 #: what a run folder's earlier results look like (removed before a new run writes its own, see clear_outputs)
 RUN_OUTPUTS = ("metrics.json", "trace.csv", "bounds.json", "*.png", "can.*", "plant_log.npz", "config.yaml",
-               "plant.stderr")
+               "plant.stderr", "run.mcap")
 #: free space kept beyond the estimate of a run's results [bytes]
 SPACE_MARGIN = 1 << 20
 
@@ -260,17 +260,18 @@ def _read_holder(fd: int) -> str:
 
 
 class CanLog(can.Listener):
-    """The streamed CAN log of a run: python-can's writer for ``path`` (format by suffix), writing under the
-    partial name; :meth:`close` renames it into place, or — if writing failed — removes it (full disk) or
-    leaves it under the partial name, and keeps the reason in :attr:`error`.
+    """The streamed CAN log of a run, written under the partial name; :meth:`close` renames it into place, or —
+    if writing failed — removes it (full disk) or leaves it under the partial name, and keeps the reason in
+    :attr:`error`.
 
-    Frames reach the writer with ``channel`` cleared: python-can's BLF/ASC writers turn a channel *name*'s
-    trailing digits into the channel number (``omr-hil-99999`` → 99999), which overflows BLF's u16 field; the
-    log of a single bus needs no channel number. A failing write (ENOSPC) never raises into python-can's
-    Notifier thread: the first error is kept, later frames are dropped, the run goes on.
+    ``open_writer(path)`` makes the format's writer (default: python-can's ``can.Logger``, format by suffix;
+    the HIL passes :func:`drivers.canlog.open_can_log`, which also clears the frames' channel names). A failing
+    write (ENOSPC) never raises into python-can's Notifier thread: the first error is kept, later frames are
+    dropped, the run goes on.
     """
 
-    def __init__(self, path: str | os.PathLike[str]) -> None:
+    def __init__(self, path: str | os.PathLike[str],
+                 open_writer: Callable[[Path], can.Listener] | None = None) -> None:
         self.path = Path(path)
         self.partial = partial_path(self.path)
         self.error: str | None = None
@@ -278,14 +279,13 @@ class CanLog(can.Listener):
         self._closed = False
         self._full = False  # the error was a full disk
         try:
-            self.writer = can.Logger(str(self.partial))
+            self.writer = (open_writer or (lambda p: can.Logger(str(p))))(self.partial)
         except OSError as e:
             raise OutputError(os_error_message(self.path, e)) from None
 
     def on_message_received(self, msg: can.Message) -> None:
         if self.error is not None:
             return
-        msg.channel = None  # this listener's own copy of the frame (each bus receives its own)
         try:
             self.writer.on_message_received(msg)
             self.frames += 1

@@ -8,7 +8,8 @@ Bus kinds:
   (``omr plant``), as controller and robot would face each other over a real bus;
 * ``socketcan`` — the kernel's CAN (``vcan0`` in HIL, ``can0`` on the robot); plant as its own process.
 
-A third bus on the same channel listens to everything for the CAN log (python-can's BLF/ASC writers).
+A third bus on the same channel listens to everything for the CAN log (drivers/canlog.py: python-can's writers,
+the format by suffix).
 """
 
 from __future__ import annotations
@@ -29,6 +30,7 @@ import numpy as np
 import yaml
 
 from drivers.bus import open_bus
+from drivers.canlog import open_can_log
 from drivers.motor_group import MotorGroup
 from drivers.protocol import REJECT_REASONS, frame_bits, get_protocol
 from firmware_py.config import Config, feasibility_problems, to_dict
@@ -131,10 +133,11 @@ def run_hil(cfg: Config, o: HILOptions) -> tuple[dict[str, Any], int]:
         lockstep_in_process = in_process and cfg.loop.clock == "lockstep"
         if lockstep_in_process:
             bus_kw["preserve_timestamps"] = True  # frames carry the simulated time (the emulator stamps it)
-        robot_bus = stack.enter_context(open_bus(cfg.bus.interface, channel, **bus_kw))
-        log_bus = stack.enter_context(open_bus(cfg.bus.interface, channel, **bus_kw))
+        robot_bus = stack.enter_context(open_bus(cfg.bus.interface, channel, cfg.bus.bitrate, **bus_kw))
+        log_bus = stack.enter_context(open_bus(cfg.bus.interface, channel, cfg.bus.bitrate, **bus_kw))
         log_path = out / f"can.{o.log_format}"
-        writer = CanLog(log_path)  # streamed under can.partial.*, renamed when closed (firmware_py.results)
+        # streamed as can.partial.*, renamed into place when closed (firmware_py.results)
+        writer = CanLog(log_path, open_can_log)
         notifier = can.Notifier(log_bus, [writer], timeout=0.05)
         stack.callback(_stop_logging, notifier, writer)
 

@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import argparse
 import contextlib
+import logging
 import signal
 import sys
 import threading
@@ -27,6 +28,9 @@ class UsageError(Exception):
 
 def _parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="omr", description="omni-dsc: BLF neural adaptive DSC for omni robots")
+    p.add_argument("--version", action="version", version=f"%(prog)s (omni-dsc) {version()}")
+    p.add_argument("-v", "--verbose", action="count", default=0,
+                   help="log more (-v: info, -vv: debug, python-can's included); default: warnings only")
     sub = p.add_subparsers(dest="cmd", required=True, metavar="COMMAND")
 
     s = sub.add_parser("sim", help="closed-loop numerical simulation (no CAN)")
@@ -39,18 +43,46 @@ def _parser() -> argparse.ArgumentParser:
     c = sub.add_parser("check-config", help="validate a config file; exit 0 or 2")
     c.add_argument("file", type=Path)
 
-    d = sub.add_parser("describe-config", help="print the configuration reference (Markdown)")
-    d.set_defaults()
+    d = sub.add_parser("describe-config", help="print the configuration reference (Markdown), or its JSON Schema")
+    d.add_argument("--json-schema", action="store_true",
+                   help="print a JSON Schema of config files instead (for editors: yaml-language-server)")
 
     pl = sub.add_parser("plot", help="redraw the figures of a run folder from its trace.csv files")
     pl.add_argument("dir", type=Path, help="DIR/<controller>/trace.csv (as written by omr sim), or one run folder")
     pl.add_argument("--config", type=Path, default=None,
                     help="bounds from this config (default: bounds.json beside each trace, else embedded paper)")
 
-    from tools import cli_hil
+    from tools import cli_hil, cli_replay
 
     cli_hil.add_parsers(sub)
+    cli_replay.add_parsers(sub)
     return p
+
+
+def version() -> str:
+    """The installed distribution's version (pyproject.toml is the one owner)."""
+    from importlib.metadata import PackageNotFoundError
+    from importlib.metadata import version as dist_version
+
+    try:
+        return dist_version("omni-dsc")
+    except PackageNotFoundError:
+        return "unknown (not installed: run `pip install -e .`)"
+
+
+#: loggers quieter than the rest: python-can's socketcand client warns on every TCP read that splits a frame
+#: ("Got incomplete message"), normal on a stream socket and noise on a user's console
+_QUIET_LOGGERS = {"can.interfaces.socketcand.socketcand": logging.ERROR}
+
+
+def setup_logging(verbosity: int = 0) -> None:
+    """stdlib logging for the ``omr`` process (library modules only ever call ``logging.getLogger``)."""
+    level = logging.WARNING if verbosity <= 0 else logging.INFO if verbosity == 1 else logging.DEBUG
+    logging.basicConfig(level=level, format="omr: %(levelname)s: %(name)s: %(message)s", stream=sys.stderr,
+                        force=True)
+    if verbosity < 2:
+        for name, lvl in _QUIET_LOGGERS.items():
+            logging.getLogger(name).setLevel(lvl)
 
 
 def _load(path: Path | None):  # -> Config
@@ -210,8 +242,13 @@ def cmd_plot(a: argparse.Namespace) -> int:
 
 def cmd_describe_config(a: argparse.Namespace) -> int:
     from firmware_py.config import Config
-    from firmware_py.schema import describe
+    from firmware_py.schema import describe, json_schema
 
+    if a.json_schema:
+        import json
+
+        print(json.dumps(json_schema(Config, "omni-dsc configuration"), indent=2, ensure_ascii=False))
+        return 0
     print(describe(Config))
     return 0
 
@@ -282,10 +319,11 @@ def main(argv: Sequence[str] | None = None) -> int:
 def _main(argv: Sequence[str] | None) -> int:
     parser = _parser()
     a = parser.parse_args(argv)  # bad arguments: argparse prints usage and exits 2
-    from tools import cli_hil
+    setup_logging(a.verbose)
+    from tools import cli_hil, cli_replay
 
     handlers = {"sim": cmd_sim, "check-config": cmd_check_config, "describe-config": cmd_describe_config,
-                "plot": cmd_plot, **cli_hil.HANDLERS}
+                "plot": cmd_plot, **cli_hil.HANDLERS, **cli_replay.HANDLERS}
     from drivers.bus import BusOpenError
     from firmware_py.results import OutputError
     from firmware_py.schema import ConfigError
