@@ -7,9 +7,7 @@ under User-Mode Linux where imports are many times slower.
 from __future__ import annotations
 
 import contextlib
-import os
 import signal
-import tempfile
 import threading
 from pathlib import Path
 from typing import Any
@@ -19,6 +17,7 @@ import numpy as np
 from drivers.bus import open_bus
 from drivers.protocol import get_protocol
 from firmware_py.config import Config
+from firmware_py.results import write_atomic
 from hil.plant_sim import PlantSimulator
 
 
@@ -48,10 +47,13 @@ def run_plant(cfg: Config, bus_kind: str, channel: str, protocol: str, clock: st
                 import can
 
                 from drivers.canlog import open_can_log
+                from firmware_py.results import CanLog
 
                 log_bus = stack.enter_context(open_bus(bus_kind, channel, **kw))
-                notifier = can.Notifier(log_bus, [open_can_log(can_log)], timeout=0.05)
-                stack.callback(notifier.stop)  # stops (flushes, closes) the writer; before the bus closes
+                writer = CanLog(can_log, open_can_log)  # streamed under the partial name, renamed when closed
+                stack.callback(writer.close)
+                notifier = can.Notifier(log_bus, [writer], timeout=0.05)
+                stack.callback(notifier.stop)  # stops (flushes) the writer; before the bus closes, then close()
             plant = PlantSimulator(cfg, bus, protocol, frame_hook=faults.hook if faults else None,
                                    lockstep=clock == "lockstep",
                                    periodic_heartbeat=bus_kind == "socketcan" and clock == "realtime" and not faults)
@@ -71,9 +73,7 @@ def run_plant(cfg: Config, bus_kind: str, channel: str, protocol: str, clock: st
                 timer.cancel()
                 if log is not None:
                     hist = np.array(plant.history) if plant.history else np.zeros((0, 10))
-                    tmp = Path(tempfile.mkstemp(dir=log.parent, suffix=".npz")[1])
-                    np.savez(tmp, history=hist)
-                    os.replace(tmp, log)
+                    write_atomic(log, lambda tmp: np.savez(tmp, history=hist))  # complete or absent
     finally:
         for s_, h in old.items():
             signal.signal(s_, h)

@@ -32,13 +32,14 @@ import yaml
 from drivers.bus import open_bus
 from drivers.canlog import open_can_log
 from drivers.motor_group import MotorGroup
-from drivers.protocol import frame_bits, get_protocol
+from drivers.protocol import REJECT_REASONS, frame_bits, get_protocol
 from firmware_py.config import Config, feasibility_problems, to_dict
 from firmware_py.controllers import SIGNALS, make_controller
 from firmware_py.controllers.base import N_SIGNALS
 from firmware_py.estimator import StateEstimator, WheelStateEstimator, quantisation_sigma, realtime_angle_sigma
 from firmware_py.loop import TELEMETRY_COLUMNS, ControlLoop, LoopResult
 from firmware_py.metrics import TRACE_COLUMNS, run_metrics, write_metrics, write_trace
+from firmware_py.results import CanLog, atomic_open, clear_outputs
 from firmware_py.safety import SafetySupervisor, install_signal_handlers
 from firmware_py.timing import realtime_setup, realtime_teardown
 from hil.errors import HILSetupError
@@ -144,13 +145,21 @@ def run_hil(cfg: Config, o: HILOptions) -> tuple[dict[str, Any], int]:
             functools.partial(open_bus, cfg.bus.interface, channel, cfg.bus.bitrate, **bus_kw)
         robot_bus = stack.enter_context(open_one())
         log_path = out / f"can.{o.log_format}"
-        if in_process or o.robot:
-            stop_log = start_can_log(open_can_log(log_path), channel, in_process and cfg.hil.virtual_bus == "inproc",
-                                     open_one)
+        # streamed as can.partial.* — in process: recorded in a ring and written at the end — and renamed into
+        # place when closed (firmware_py.results); across processes the plant's process writes it the same way
+        writer = CanLog(log_path, open_can_log) if in_process or o.robot else None
+        stop_log_once: list[bool] = []
+
+        def stop_log() -> None:
+            if writer is None or stop_log_once:
+                return
+            stop_log_once.append(True)
+            stop_frames()
+            writer.close()
+
+        if writer is not None:
+            stop_frames = start_can_log(writer, channel, in_process and cfg.hil.virtual_bus == "inproc", open_one)
             stack.callback(stop_log)
-        else:  # the plant's process writes the log (no logging thread in this process, next to the loop)
-            def stop_log() -> None:
-                pass
 
         plant: PlantSimulator | None = None
         plant_thread: threading.Thread | None = None
@@ -170,7 +179,8 @@ def run_hil(cfg: Config, o: HILOptions) -> tuple[dict[str, Any], int]:
                 faults.attach(plant)
         else:
             cfg_path = out / "config.yaml"
-            cfg_path.write_text(yaml.safe_dump(to_dict(cfg), sort_keys=False))
+            with atomic_open(cfg_path) as fh:
+                fh.write(yaml.safe_dump(to_dict(cfg), sort_keys=False))
             cmd = [*_plant_command(cfg_path, cfg, o, plant_log, duration, port), "--can-log", str(log_path)]
             proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=open(out / "plant.stderr", "wb"))
             stack.callback(_end_process, proc)
@@ -253,14 +263,20 @@ def run_hil(cfg: Config, o: HILOptions) -> tuple[dict[str, Any], int]:
         metrics, table = _outputs(cfg, o, ctrl.name, res, true_hist, group, wall, safety)
         if faults is not None:
             metrics["faults"] = faults.summary()
+        log_error = writer.error if writer is not None else (
+            None if log_path.is_file() else f"{log_path}: the plant process wrote no CAN log (see plant.stderr)")
+        metrics["can"]["log_error"] = log_error  # None: the CAN log is complete
+        ours = ([log_path] if log_error is None else []) + (
+            [cfg_path, plant_log, out / "plant.stderr"] if proc is not None else [])
+        clear_outputs(out, keep=ours)  # an earlier run's files never sit beside this run's
         write_metrics(out / "metrics.json", metrics)
         write_trace(out / "trace.csv", TRACE_COLUMNS + EXTRA_COLUMNS + EST_COLUMNS, table)
     if o.figures:
         from tools import figures
 
         figures.plot_dir(out, cfg)
-    # 0: the run completed; 1: a safety stop (or SIGINT/SIGTERM) ended it early
-    return metrics, (0 if safety.stop_reason == "completed" else 1)
+    # 0: the run completed; 1: a safety stop (or SIGINT/SIGTERM) ended it early, or the CAN log is incomplete
+    return metrics, (0 if safety.stop_reason == "completed" and log_error is None else 1)
 
 
 EST_COLUMNS = ("est_x", "est_y", "est_theta", "est_vx", "est_vy", "est_omega")
@@ -368,6 +384,7 @@ def _outputs(cfg: Config, o: HILOptions, name: str, res: LoopResult, hist: np.nd
     bits = frame_bits(8)
     m["can"] = {
         "tx": group.tx, "rx": group.rx, "dropped": group.dropped, "rejected": group.rejected,
+        "rejected_by_reason": {REJECT_REASONS[k]: n for k, n in enumerate(group.reject_counts) if k and n},
         "bus_load": (group.tx + group.rx) * bits / (cfg.bus.bitrate * dur),
         "protocol": cfg.motors.protocol, "interface": cfg.bus.interface,
         "kernel_filters": group.kernel_filters,

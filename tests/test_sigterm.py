@@ -36,6 +36,7 @@ import yaml
 
 from drivers import odrive as od
 from firmware_py.config import load_config
+from firmware_py.results import partial_path
 
 ROOT = Path(__file__).resolve().parents[1]
 CONFIG = ROOT / "config" / "hil-odrive-500hz.yaml"
@@ -88,7 +89,9 @@ def _attempt(out: Path, config: Path) -> dict:
     t0 = time.monotonic()
     folder = out / "blf-dsc"
     try:
-        running = _wait_running(proc, folder / "can.blf", stderr, t0)
+        # the log is streamed under its partial name and renamed when closed (firmware_py.results); an in-process
+        # run writes it at the end, so the runner's "loop starting" line tells too
+        running = _wait_running(proc, partial_path(folder / "can.blf"), stderr, t0)
         if not running:
             if proc.poll() is None:
                 raise AssertionError(f"the HIL did not start within 25 s: {stderr.read_text()[-2000:]}")
