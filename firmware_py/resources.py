@@ -57,6 +57,20 @@ LOOP_STATS_PER_STEP = 3 * _F8 + 1
 PLANT_HISTORY_PER_STEP = 448
 #: buses, CAN-log writer buffers, controller, estimator, emulator: independent of the run's length
 LOOP_FIXED_BYTES = 4 << 20
+#: the in-process HIL's CAN log (hil/inproc_bus.py): a ring per sending bus (the loop's, the plant's), ≈ 35 B per
+#: frame, sized for the run up to 2¹⁸ frames (a longer run writes from a thread once a ring is half full)
+FRAME_LOG_BYTES_PER_FRAME = 40
+FRAME_LOG_SENDERS = 2
+
+
+def frame_log_capacity(cycles: int) -> int:
+    """Frames per sender's ring for a run of ``cycles``: 3.5 per cycle (3 feedback frames and the heartbeats, or
+    3 commands) and 1024 for the start-up, as a power of two in [4096, 2¹⁸]."""
+    need = 3.5 * cycles + 1024
+    cap = 4096
+    while cap < need and cap < (1 << 18):
+        cap <<= 1
+    return cap
 # ---- figures (matplotlib, Agg): the canvases and artists of the largest figure, independent of the run length
 FIGURES_BYTES = 128 << 20
 #: the interpreter with numpy, python-can, filterpy imported (resident, not part of a run's estimate)
@@ -125,6 +139,10 @@ def memory_estimate(cfg: Config, command: str, duration: float | None = None, *,
             realtime = cfg.loop.clock == "realtime"
             per_s = 2.0 * max(1.0 / Ts, cfg.hil.encoder_rate_hz) if realtime else 1.0 / Ts
             est.parts["plant record"] = float(PLANT_HISTORY_PER_STEP) * per_s * d
+            in_process = cfg.bus.interface == "virtual" if in_process_plant is None else in_process_plant
+            if in_process and cfg.hil.virtual_bus == "inproc":
+                est.parts["CAN log ring"] = float(FRAME_LOG_SENDERS * FRAME_LOG_BYTES_PER_FRAME
+                                                  * frame_log_capacity(min(n, 1 << 40)))
     else:
         raise ValueError(f"no memory estimate for command {command!r}")
     if figures and command != "run":

@@ -22,9 +22,11 @@ their own buses concurrently. ``recv`` with a timeout polls (0.1 ms sleeps): the
 
 from __future__ import annotations
 
+import heapq
 import threading
 import time
 from collections import deque
+from collections.abc import Iterator
 from typing import Any
 
 import can
@@ -76,7 +78,7 @@ class InProcessBus(can.BusABC):
         *,
         receive_own_messages: bool = False,
         preserve_timestamps: bool = False,
-        pool_size: int = 4096,
+        pool_size: int = 2048,
         **kwargs: Any,
     ) -> None:
         if pool_size < 2:
@@ -278,18 +280,16 @@ class _SenderLog:
         self._j = j
         self.written += 1.0  # last: a concurrent reader sees only complete frames
 
-    def take(self) -> list[tuple[float, float, int, int, int, bytes]]:
-        """The frames recorded since the last take (writer side; allocates)."""
+    def take(self) -> Iterator[tuple[float, float, int, int, int, bytes]]:
+        """The frames recorded since the last take, oldest first (writer side; allocates as it goes)."""
         end, start = int(self.written), int(self.read)
-        out = []
         for k in range(start, end):
             pos = k % self.capacity
             b, j = divmod(pos, 256)
             ln = int(self._len[b, j])
-            out.append((float(self._ts[b, j]), float(self._seq[b, j]), int(self._id[b, j]), int(self._flags[b, j]),
-                        int(self._dlc[b, j]), bytes(self._data[b, 8 * j : 8 * j + ln])))
-        self.read = float(end)
-        return out
+            yield (float(self._seq[b, j]), float(self._ts[b, j]), int(self._id[b, j]), int(self._flags[b, j]),
+                   int(self._dlc[b, j]), bytes(self._data[b, 8 * j : 8 * j + ln]))
+            self.read = float(k + 1)
 
 
 class FrameLog:
@@ -309,10 +309,10 @@ class FrameLog:
     listener : can.Listener
         Receives every frame (a new :class:`can.Message` each) in send order; stopped by :meth:`close`.
     capacity : int
-        Ring size per sending bus, in frames (≈ 40 bytes each).
+        Ring size per sending bus, in frames (≈ 35 bytes each).
     """
 
-    def __init__(self, channel: str, listener: can.Listener, capacity: int = 1 << 19) -> None:
+    def __init__(self, channel: str, listener: can.Listener, capacity: int = 1 << 18) -> None:
         if capacity < 2:
             raise ValueError(f"capacity must be ≥ 2, got {capacity}")
         self.listener = listener
@@ -354,15 +354,16 @@ class FrameLog:
     def flush(self) -> int:
         """Write every frame recorded so far to the listener, in send order; returns how many."""
         with self._flush_lock:
-            frames = [f for r in self._rings for f in r.take()]
-            frames.sort(key=lambda f: (f[1], f[0]))  # send order (a channel-wide counter), then time
-            for ts, _seq, arb, flags, dlc, data in frames:
+            n = 0
+            # each ring is in its sender's order; merged by the channel-wide send counter (then time), streamed
+            for _seq, ts, arb, flags, dlc, data in heapq.merge(*(r.take() for r in self._rings)):
                 self.listener.on_message_received(can.Message(
                     timestamp=ts, arbitration_id=arb, is_extended_id=bool(flags & _EXT),
                     is_remote_frame=bool(flags & _RTR), is_error_frame=bool(flags & _ERR), is_fd=bool(flags & _FD),
                     dlc=dlc, data=data, check=False))
-            self.written += len(frames)
-            return len(frames)
+                n += 1
+            self.written += n
+            return n
 
     def _drain(self) -> None:
         while not self._closed:
@@ -401,14 +402,16 @@ def open_virtual(transport: str, channel: str, **kw: Any) -> can.BusABC:
     return open_bus("virtual", channel, **kw)
 
 
-def start_can_log(listener: can.Listener, channel: str, inproc: bool, open_log_bus: Any) -> Any:
+def start_can_log(listener: can.Listener, channel: str, inproc: bool, open_log_bus: Any,
+                  capacity: int = 1 << 18) -> Any:
     """Start logging every frame of ``channel`` to ``listener``; returns ``stop()`` (idempotent).
 
-    In-process: a :class:`FrameLog` on the channel (no third bus, no notifier thread during the run). Otherwise
-    ``open_log_bus()`` gives a bus that hears everything, read by a python-can Notifier, as before.
+    In-process: a :class:`FrameLog` on the channel (no third bus, no notifier thread during the run), ``capacity``
+    frames per sender (:func:`firmware_py.resources.frame_log_capacity`). Otherwise ``open_log_bus()`` gives a bus
+    that hears everything, read by a python-can Notifier, as before.
     """
     if inproc:
-        log = FrameLog(channel, listener)
+        log = FrameLog(channel, listener, capacity)
         return log.close
     bus = open_log_bus()
     notifier = can.Notifier(bus, [listener], timeout=0.05)

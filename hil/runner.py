@@ -39,6 +39,7 @@ from firmware_py.controllers.base import N_SIGNALS
 from firmware_py.estimator import StateEstimator, WheelStateEstimator, quantisation_sigma, realtime_angle_sigma
 from firmware_py.loop import TELEMETRY_COLUMNS, ControlLoop, LoopResult
 from firmware_py.metrics import TRACE_COLUMNS, run_metrics, write_metrics, write_trace
+from firmware_py.resources import frame_log_capacity
 from firmware_py.results import CanLog, atomic_open, clear_outputs
 from firmware_py.safety import SafetySupervisor, install_signal_handlers
 from firmware_py.timing import realtime_setup, realtime_teardown
@@ -158,7 +159,8 @@ def run_hil(cfg: Config, o: HILOptions) -> tuple[dict[str, Any], int]:
             writer.close()
 
         if writer is not None:
-            stop_frames = start_can_log(writer, channel, in_process and cfg.hil.virtual_bus == "inproc", open_one)
+            stop_frames = start_can_log(writer, channel, in_process and cfg.hil.virtual_bus == "inproc", open_one,
+                                        frame_log_capacity(round(duration / cfg.sim.Ts)))
             stack.callback(stop_log)
 
         plant: PlantSimulator | None = None
