@@ -138,6 +138,8 @@ class ControlLoop:
         angle, speed, angle_now = [0.0] * 3, [0.0] * 3, [0.0] * 3
         tau, tau_cmd, tau_prev = [0.0] * 3, [0.0] * 3, [0.0] * 3
         last_fb_t, fb_age, axis_error = [0.0] * 3, [0.0] * 3, [0] * 3
+        fresh_est = [False] * 3  # realtime: the fresh readings young enough to fuse (at most max_age old)
+        max_age = max(5.0 * Ts, 0.005)
         fb_angle, fb_speed, fb_stamp, fb_error, fresh = fb.angle, fb.speed, fb.stamp, fb.axis_error, fb.fresh
         # telemetry views, made once (slicing per cycle would make a view object each time)
         sig_view = row[_C["sig0"] : _C["sig0"] + N_SIGNALS]
@@ -224,16 +226,20 @@ class ControlLoop:
                     # Realtime: each frame was sampled when the driver sent it, not at this cycle's wake-up.
                     # Carry every fresh angle forward by its own age (φ + ω·age) and estimate at the wall
                     # time of this cycle: a 1 ms phase slip at 2 rad/s is 2e-3 rad, ~10σ of the encoder.
+                    # A reading older than max_age (it waited for the loop through a stall of the machine) is
+                    # not fused: it tells the state of then; the filter predicts, the next readings correct.
                     t_now = wall()
                     i = 0
                     while i < 3:
                         a = fb_angle.item(i)
                         w = fb_speed.item(i)
                         age = t_now - fb_stamp.item(i)
-                        angle_now[i] = a + w * age if 0.0 <= age < 0.05 else a
+                        ok = 0.0 <= age < max_age
+                        angle_now[i] = a + w * age if ok else a
                         speed[i] = w
+                        fresh_est[i] = ok and fresh[i]
                         i += 1
-                    est.update(t_now - t_est0, angle_now, speed, tau_prev, fresh)
+                    est.update(t_now - t_est0, angle_now, speed, tau_prev, fresh_est)
                 t_estimated = perf()
                 tau_arr = ctrl.step(t, x1, x2, dt)
                 tau[0], tau[1], tau[2] = tau_arr.item(0), tau_arr.item(1), tau_arr.item(2)

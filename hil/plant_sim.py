@@ -187,32 +187,36 @@ class PlantSimulator:
             wall = perf() - w0
             if duration is not None and wall > duration:
                 break
-            self._handle_queued(wall)
-            if self.started:
-                if t_start is None:
-                    t_start = wall if self._t_start_hint is None else self._t_start_hint
-                # integrate to this very moment (whole periods, then the remainder), so that the frames sent
-                # now carry the state at their timestamp
+            if t_start is not None:
+                # integrate to this very moment (whole periods, then the remainder) with the torques in force
+                # since the last tick — commands that arrived meanwhile act from now on, even after a stall of
+                # the whole process — so that the frames sent now carry the state at their timestamp
                 while self.t + self.Ts <= wall - t_start:
                     self.advance(self.Ts)
                 rest = wall - t_start - self.t
                 if rest > 1e-7:
                     self.advance(rest)
+            self._handle_queued(wall)
+            if self.started and t_start is None:
+                t_start = wall if self._t_start_hint is None else self._t_start_hint
             em.tick(wall)
 
     def _handle_queued(self, now: float) -> None:
-        """Handle every frame already on the bus; the first torque command starts the experiment.
+        """Handle every frame already on the bus; the first non-zero torque command starts the experiment.
 
-        It starts when that frame was sent (its bus timestamp on the drivers' clock, where known), not when this
-        thread got to it: the loop's start-up may have held the GIL meanwhile.
+        Zero-torque commands before it (the controller's start-up feeding the drives' watchdog) leave the robot
+        standing at its initial state. It starts when that frame was sent (its bus timestamp on the drivers'
+        clock, where known), not when this thread got to it: the loop's start-up may have held the GIL meanwhile.
         """
         em = self.emulator
         recv = em.bus.recv
+        tq = em.wheel_torques
         for _ in range(10_000):
             msg = recv(0.0)
             if msg is None:
                 break
-            if em.handle(msg, now) and not self.started and em.is_torque_command(msg):
+            if (em.handle(msg, now) and not self.started and em.is_torque_command(msg)
+                    and (tq[0] != 0.0 or tq[1] != 0.0 or tq[2] != 0.0)):
                 self.started = True
                 sent = msg.timestamp - em.stamp_offset
                 self._t_start_hint = sent if em.stamp_offset and now - 1.0 < sent <= now else now

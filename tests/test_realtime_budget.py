@@ -311,3 +311,47 @@ def test_frame_log_has_every_frame_in_send_order() -> None:
         b.shutdown()
     assert [(m.arbitration_id, m.timestamp, bytes(m.data)) for m in keep.msgs] == sent
     assert log.dropped == 0 and log.written == 300
+
+
+@pytest.mark.slow
+def test_whole_process_stalls_are_ridden_out(tmp_path) -> None:
+    # `omr hil --config config/paper.yaml --clock realtime` (1 kHz, 20 ms feedback timeout, the plant a thread
+    # of the same process) frozen twice for 60 ms with SIGSTOP/SIGCONT — the loop and the emulated drives
+    # together, as when this VM stalls. Expected: the run completes (each stall is the loop's own gap, credited;
+    # 60 ms < safety.max_loop_gap_s = 100 ms and < the emulated ODrive's 100 ms watchdog), every bound held,
+    # and the estimate is right again after each stall (the plant applies the commands that came during a stall
+    # from its end on, the loop fuses no reading older than 5 periods): velocity error below 20 mm/s.
+    import json
+    import os
+    import signal
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    root = Path(__file__).resolve().parents[1]
+    out = tmp_path / "run"
+    err = tmp_path / "stderr.txt"
+    with err.open("wb") as se:
+        proc = subprocess.Popen([sys.executable, "-m", "firmware_py", "hil", "--config", "config/paper.yaml",
+                                 "--clock", "realtime", "--duration", "6", "--no-figures", "--out", str(out)],
+                                cwd=root, stdout=subprocess.DEVNULL, stderr=se)
+    try:
+        t_end = time.monotonic() + 60.0
+        while b"loop starting" not in err.read_bytes():
+            assert proc.poll() is None and time.monotonic() < t_end, err.read_text()
+            time.sleep(0.05)
+        for delay in (2.0, 1.5):
+            time.sleep(delay)
+            os.kill(proc.pid, signal.SIGSTOP)
+            time.sleep(0.060)
+            os.kill(proc.pid, signal.SIGCONT)
+        assert proc.wait(timeout=60.0) == 0, err.read_text()[-2000:]
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait()
+    m = json.loads((out / "blf-dsc" / "metrics.json").read_text())
+    assert m["safety"]["stop_reason"] == "completed", m["safety"]
+    assert m["loop"]["max_gap_ms"] >= 55.0 and m["safety"]["max_loop_gap_ms"] >= 55.0  # the stalls happened
+    assert m["violation_time_s"] == {"x1": 0.0, "x2": 0.0}
+    assert max(m["estimator"]["velocity_max_error"]) < 0.020, m["estimator"]
