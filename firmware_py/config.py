@@ -340,6 +340,9 @@ class HILConfig:
     pos_noise_counts: float = param(0.0, "encoder angle noise std (before quantisation)", "counts", ge=0)
     vel_noise: float = param(0.0, "speed measurement noise std", "rev/s", ge=0)
     seed: int = param(1, "random seed of noise and faults", "", ge=0)
+    plant_with_loop: bool = param(False, "realtime in-process plant: its thread on the loop's CPU (loop.cpus, or the "
+                                  "last CPU the process may use; both pinned for the run): a stall of that CPU then "
+                                  "stalls both and is credited as the loop's own gap, at the cost of sharing it")
     switch_interval_s: float = param(0.0005, "realtime in-process plant: sys.setswitchinterval while the loop runs "
                                      "(the longest a thread waits for the GIL held by the other)", "s", gt=0, le=0.1)
     virtual_bus: str = param(

@@ -58,15 +58,16 @@ PLANT_HISTORY_PER_STEP = 448
 #: buses, CAN-log writer buffers, controller, estimator, emulator: independent of the run's length
 LOOP_FIXED_BYTES = 4 << 20
 #: the in-process HIL's CAN log (hil/inproc_bus.py): a ring per sending bus (the loop's, the plant's), ≈ 35 B per
-#: frame, sized for the run up to 2¹⁸ frames (a longer run writes from a thread once a ring is half full)
+#: frame, sized for the run up to 2¹⁸ frames (a longer run writes from a thread once a ring is 3/4 full)
 FRAME_LOG_BYTES_PER_FRAME = 40
 FRAME_LOG_SENDERS = 2
 
 
 def frame_log_capacity(cycles: int) -> int:
     """Frames per sender's ring for a run of ``cycles``: 3.5 per cycle (3 feedback frames and the heartbeats, or
-    3 commands) and 1024 for the start-up, as a power of two in [4096, 2¹⁸]."""
-    need = 3.5 * cycles + 1024
+    3 commands) and 1024 for the start-up, under the three quarters at which a background writer would start,
+    as a power of two in [4096, 2¹⁸]."""
+    need = (3.5 * cycles + 1024) / 0.75
     cap = 4096
     while cap < need and cap < (1 << 18):
         cap <<= 1

@@ -22,7 +22,9 @@ their own buses concurrently. ``recv`` with a timeout polls (0.1 ms sleeps): the
 
 from __future__ import annotations
 
+import contextlib
 import heapq
+import os
 import threading
 import time
 from collections import deque
@@ -244,7 +246,7 @@ class _SenderLog:
         self.read = 0.0  # frames taken by the writer
         self.dropped = 0.0
         self._cap = float(self.capacity)
-        self.half = self._cap / 2.0
+        self.half = 0.75 * self._cap  # (the writer thread starts at three quarters)
 
     def record(self, msg: can.Message, ts: float, seq: float) -> None:
         if self.written - self.read >= self._cap:
@@ -297,9 +299,10 @@ class FrameLog:
 
     Each bus on the channel records what it sends into a preallocated ring of its own (a few array stores,
     nothing allocated, no lock: one sending thread per bus). Frames reach ``listener`` (a python-can log
-    writer) in send order from :meth:`flush`: at :meth:`close`, and — once a ring has been half full (a long
-    run) — from a background thread started then. So a run of up to ``capacity / 2`` frames per sender (≈ 90 s
-    of ODrive traffic at 1 kHz) has no logging thread at all and writes its log after the loop has ended.
+    writer) in send order from :meth:`flush`: at :meth:`close`, and — once a ring is three quarters full (a
+    long run) — from a background thread started then, at normal priority. A ring sized for the run
+    (:func:`firmware_py.resources.frame_log_capacity`) means no logging thread at all: the log is written after
+    the loop has ended.
     A frame that finds its ring full is counted in :attr:`dropped`; the sender never blocks.
 
     Parameters
@@ -366,6 +369,12 @@ class FrameLog:
             return n
 
     def _drain(self) -> None:
+        # started from the loop's or the plant's thread, it would inherit their SCHED_FIFO and CPU: a writer at
+        # real-time priority would take the CPU from the emulated drives for as long as a flush lasts
+        with contextlib.suppress(OSError, AttributeError):
+            os.sched_setscheduler(0, os.SCHED_OTHER, os.sched_param(0))
+        with contextlib.suppress(OSError, AttributeError):
+            os.sched_setaffinity(0, range(os.cpu_count() or 1))
         while not self._closed:
             self.flush()
             time.sleep(0.25)

@@ -157,19 +157,24 @@ class PlantSimulator:
             em.feedback_now(drv_t)
 
     def run_realtime(self, stop: threading.Event, duration: float | None = None, rate_hz: float | None = None,
-                     fifo_priority: int | None = None) -> None:
+                     fifo_priority: int | None = None, cpus: list[int] | None = None) -> None:
         """Wall-clock plant: every period handle frames, integrate to now, send what is due.
 
         The drivers' clock (cyclic frames, watchdog) is wall time since this call; the plant's own time
         starts with the first applied torque (:attr:`started`), so that the robot stands still while the
         controller starts up, and ``self.t`` is then the experiment's time. ``fifo_priority``: run this thread
-        under SCHED_FIFO at that priority (emulated drives do not stall when the machine is busy; where it is
-        not permitted the thread stays as it is).
+        under SCHED_FIFO at that priority (emulated drives do not stall when the machine is busy); ``cpus``: on
+        these CPUs only. Where either is not permitted the thread stays as it is.
         """
         if fifo_priority is not None:
             try:
                 os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(fifo_priority))  # this thread only
             except (OSError, AttributeError):
+                pass
+        if cpus:
+            try:
+                os.sched_setaffinity(0, cpus)  # this thread only
+            except (OSError, AttributeError, ValueError):
                 pass
         rate = rate_hz or max(1.0 / self.Ts, self.cfg.hil.encoder_rate_hz)
         clock = DeadlineClock(1.0 / rate, spin_s=0.0)  # no busy-wait: it would hold the GIL from the loop

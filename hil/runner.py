@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import contextlib
 import functools
+import os
 import signal
 import subprocess
 import sys
@@ -219,6 +220,7 @@ def run_hil(cfg: Config, o: HILOptions) -> tuple[dict[str, Any], int]:
             group.send_torques((0.0, 0.0, 0.0))
 
         after_send = None
+        loop_cpus: list[int] | None = None
         if plant is not None and cfg.loop.clock == "lockstep":
             after_send = plant.lockstep_cycle
             plant.emulator.feedback_now(0.0)
@@ -226,8 +228,13 @@ def run_hil(cfg: Config, o: HILOptions) -> tuple[dict[str, Any], int]:
             # the emulated drives must not stall while the loop runs: their thread gets SCHED_FIFO too, one
             # priority below the loop (hil/plant_sim.py); the GIL is handed over within hil.switch_interval_s
             fifo = cfg.loop.priority - 1 if cfg.loop.sched_fifo and cfg.loop.priority > 1 else None
+            # and on the loop's CPU (hil.plant_with_loop): a stall of that CPU then stalls both, which the loop's
+            # gap accounting credits, instead of silencing the drives while the loop runs on another one
+            if cfg.hil.plant_with_loop:
+                loop_cpus = list(cfg.loop.cpus) or [sorted(os.sched_getaffinity(0))[-1]]
             plant_thread = threading.Thread(target=plant.run_realtime, args=(plant_stop, duration + 2.0),
-                                            kwargs={"fifo_priority": fifo}, daemon=True, name="plant")
+                                            kwargs={"fifo_priority": fifo, "cpus": loop_cpus}, daemon=True,
+                                            name="plant")
             stack.callback(sys.setswitchinterval, sys.getswitchinterval())
             sys.setswitchinterval(cfg.hil.switch_interval_s)
             plant_thread.start()
@@ -239,7 +246,7 @@ def run_hil(cfg: Config, o: HILOptions) -> tuple[dict[str, Any], int]:
         if o.robot or cfg.loop.clock == "realtime":  # the loop's real-time measures, as on the robot
             lc = cfg.loop
             rt_report = realtime_setup(sched_fifo=lc.sched_fifo, priority=lc.priority, mlockall=lc.mlockall,
-                                       cpus=list(lc.cpus) or None, gc_freeze=False)
+                                       cpus=loop_cpus or list(lc.cpus) or None, gc_freeze=False)
             for line in rt_report:
                 print(f"omr {'run' if o.robot else 'hil'}: {line}", file=sys.stderr)
         if cfg.loop.clock == "realtime":  # (the CAN log of an in-process run is written at its end)

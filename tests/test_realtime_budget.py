@@ -345,13 +345,56 @@ def test_whole_process_stalls_are_ridden_out(tmp_path) -> None:
             os.kill(proc.pid, signal.SIGSTOP)
             time.sleep(0.060)
             os.kill(proc.pid, signal.SIGCONT)
-        assert proc.wait(timeout=60.0) == 0, err.read_text()[-2000:]
+        rc = proc.wait(timeout=60.0)
     finally:
         if proc.poll() is None:
             proc.kill()
             proc.wait()
     m = json.loads((out / "blf-dsc" / "metrics.json").read_text())
-    assert m["safety"]["stop_reason"] == "completed", m["safety"]
+    assert rc == 0 and m["safety"]["stop_reason"] == "completed", (m["safety"]["stop_detail"],
+                                                                    m["loop"]["gaps_over_ms"])
     assert m["loop"]["max_gap_ms"] >= 55.0 and m["safety"]["max_loop_gap_ms"] >= 55.0  # the stalls happened
     assert m["violation_time_s"] == {"x1": 0.0, "x2": 0.0}
     assert max(m["estimator"]["velocity_max_error"]) < 0.020, m["estimator"]
+
+
+def test_frame_log_writer_thread_runs_at_normal_priority() -> None:
+    # A ring three quarters full (a run longer than it was sized for) starts the log's writer thread from the
+    # sending thread; a sender under SCHED_FIFO (the loop, the emulated drives) must not pass its priority on:
+    # a writer at real-time priority took the CPU from the drives for a whole flush (seen: 20 ms of silence).
+    import os
+    import threading
+
+    policy: dict[str, int] = {}
+
+    def sender() -> None:
+        try:
+            os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(10))
+        except PermissionError:
+            policy["skip"] = 1
+            return
+        a, b = InProcessBus("t-prio-x", preserve_timestamps=True), InProcessBus("t-prio-x", pool_size=8)
+        class Null(can.Listener):
+            def on_message_received(self, msg: can.Message) -> None:
+                pass
+
+        log = FrameLog("t-prio-x", Null(), capacity=4096)
+        try:
+            m = can.Message(arbitration_id=1, is_extended_id=False, data=bytes(8))
+            for _ in range(3100):  # past 3/4 of 4096
+                a.send(m)
+            assert log._thread is not None
+            time.sleep(0.1)  # the writer sets its own policy as it starts
+            policy["writer"] = os.sched_getscheduler(log._thread.native_id)
+            policy["sender"] = os.sched_getscheduler(0)
+        finally:
+            log.close()
+            a.shutdown()
+            b.shutdown()
+
+    th = threading.Thread(target=sender)
+    th.start()
+    th.join(10.0)
+    if policy.get("skip"):
+        pytest.skip("SCHED_FIFO not permitted here")
+    assert policy["sender"] == os.SCHED_FIFO and policy["writer"] == os.SCHED_OTHER, policy
