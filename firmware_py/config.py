@@ -165,6 +165,24 @@ class RobustConfig:
 
 
 @dataclass(frozen=True)
+class AdaptationConfig:
+    """Noise-robust modification of the adaptive laws (eq. 29): a departure from the paper (CONTROL.md §7).
+
+    With ``dead_zone`` on, inside the noise band |s_i| ≤ δ_i = n_sigma · σ_v,i / kb2_i² (the velocity barrier
+    amplifies the velocity noise σ_v by 1/kb2²) the weights Ŵ_i are frozen, and ρ̂ is driven by the dead-zoned
+    s̃_i = s_i − δ_i sat(s_i/δ_i) instead of s_i. ``rho_max`` projects ρ̂ onto [0, rho_max]. Both off: the paper's law.
+    """
+
+    dead_zone: bool = param(False, "dead zone on s in the adaptive laws of eq. 29 (Ŵ_i frozen while |s_i| ≤ δ_i, "
+                            "ρ̂ driven by s̃ = s − δ sat(s/δ)); off: the paper's law")
+    n_sigma: float = param(3.0, "half-width of the band in noise σ: δ_i = n_sigma · σ_v,i / kb2_i²", "", ge=0)
+    velocity_sigma: Vec3 | None = param(None, "σ_v of the measured velocity the band is sized to; null: the "
+                                        "estimator's steady-state Kalman σ (estimator, motors, sim.Ts)",
+                                        "m/s, m/s, rad/s", gt=0)
+    rho_max: float | None = param(None, "projection of ρ̂ onto [0, rho_max]; null: none (the paper's law)", "", gt=0)
+
+
+@dataclass(frozen=True)
 class DSCConfig:
     """Gains of the dynamic-surface controllers: blf-dsc (eq. 26) and quadratic-dsc (eq. 47) share them."""
 
@@ -179,6 +197,7 @@ class DSCConfig:
     differentiator: DifferentiatorConfig = section(DifferentiatorConfig)
     network: NetworkConfig = section(NetworkConfig)
     robust: RobustConfig = section(RobustConfig)
+    adaptation: AdaptationConfig = section(AdaptationConfig)
 
 
 @dataclass(frozen=True)
@@ -196,6 +215,14 @@ class SimConfig:
     horizon: float = param(50.0, "run length", "s", gt=0, le=86400)
     Ts: float = param(0.001, "control period of every loop: sim, HIL, robot (zero-order hold)", "s", gt=0, le=1.0)
     trace_every: int = param(10, "write every n-th step to trace.csv (metrics use every step)", "", ge=1)
+
+
+@dataclass(frozen=True)
+class MetricsConfig:
+    """What the run metrics cover (metrics.json)."""
+
+    transient_s: float = param(10.0, "the effort block (torque rms, Σ|Δτ| per second, time at the limits, final ρ̂) "
+                               "leaves out t < transient_s", "s", ge=0)
 
 
 def _check_drives(name: str, node_ids: tuple[int, ...], direction: tuple[int, ...]) -> None:
@@ -312,6 +339,7 @@ class Config:
     dsc: DSCConfig = section(DSCConfig)
     pd: PDConfig = section(PDConfig)
     sim: SimConfig = section(SimConfig)
+    metrics: MetricsConfig = section(MetricsConfig)
     motors: MotorsConfig = section(MotorsConfig)
     bus: BusConfig = section(BusConfig)
     loop: LoopConfig = section(LoopConfig)

@@ -65,6 +65,66 @@ def run_metrics(
     }
 
 
+def effort_metrics(
+    tau: np.ndarray,
+    v: np.ndarray,
+    rho_hat: np.ndarray | None,
+    tau_min: Sequence[float],
+    tau_max: Sequence[float],
+    Ts: float,
+    transient_s: float,
+) -> dict[str, Any]:
+    """The ``effort`` block of metrics.json from every control cycle after ``transient_s``.
+
+    Parameters
+    ----------
+    tau : ndarray, shape (n, 3)
+        Applied (sent) wheel torques of every cycle [N·m] — the full-rate log, never a decimated trace.
+    v : ndarray, shape (n, 3)
+        Designed (unsaturated) torques v of eq. 7–8 [N·m].
+    rho_hat : ndarray, shape (n,), or None
+        ρ̂ of the robust term (eq. 29) per cycle; None for a controller without one (PD).
+    tau_min, tau_max : sequences of 3 float
+        Torque limits, τ ∈ [−tau_min, tau_max] [N·m].
+    Ts : float
+        Control period [s].
+    transient_s : float
+        Cycles with t < transient_s are left out (``metrics.transient_s``).
+
+    Returns
+    -------
+    dict
+        ``transient_s``, ``window_s`` (time the block covers), per wheel ``tau_rms`` [N·m] (rms of τ),
+        ``tv_rate`` [N·m/s] (Σ|τ[k] − τ[k−1]| over the window divided by its length: the chattering index,
+        total variation per second), ``saturation_fraction`` (share of the window's cycles with τ at a limit
+        or the demand v beyond it) and ``rho_hat_final`` (ρ̂ at the last cycle; null without ρ̂). With no cycle
+        after the transient (a run shorter than it) every figure is null.
+    """
+    n = len(tau)
+    assert tau.shape == (n, 3) and v.shape == (n, 3)
+    k0 = min(n, int(math.ceil(transient_s / Ts - 1e-9)))
+    w = tau[k0:]
+    m = len(w)
+    out: dict[str, Any] = {"transient_s": float(transient_s), "window_s": float(m * Ts)}
+    if m == 0:
+        out.update({"tau_rms": [None] * 3, "tv_rate": [None] * 3, "saturation_fraction": [None] * 3,
+                    "rho_hat_final": None})
+        return out
+    lo, hi = -np.asarray(tau_min, float), np.asarray(tau_max, float)
+    tol = 1e-9 * np.maximum(hi, -lo)
+    vw = v[k0:]
+    at_limit = (w >= hi - tol) | (w <= lo + tol) | (vw > hi + 1e-12) | (vw < lo - 1e-12)
+    # the first difference reaches back one cycle before the window when there is one (Σ over the window's
+    # own m cycles, divided by their m·Ts)
+    prev = tau[k0 - 1 : k0] if k0 > 0 else w[:1]
+    tv = np.abs(np.diff(np.vstack([prev, w]), axis=0)).sum(axis=0) / (m * Ts)
+    out["tau_rms"] = _l(np.sqrt(np.mean(w**2, axis=0)))
+    out["tv_rate"] = _l(tv)
+    out["saturation_fraction"] = _l(at_limit.mean(axis=0))
+    out["rho_hat_final"] = None if rho_hat is None or len(rho_hat) == 0 else _f(float(rho_hat[-1]))
+    return out
+
+
 def _l(a: np.ndarray) -> list[float]:
     return [_f(x) for x in np.asarray(a, float).tolist()]
 

@@ -65,3 +65,14 @@ class RBFNetwork:
         np.multiply(self._dW, dt * Gamma, out=self._dW)
         np.multiply(self.W, 1.0 - dt * Gamma * sigma, out=self.W)
         np.add(self.W, self._dW, out=self.W)
+
+    def adapt_rows(self, s: np.ndarray, keep: np.ndarray, Gamma: float, dt: float) -> None:
+        """One Euler step with a leakage factor per channel: Ŵ_i ← keep_i Ŵ_i + dt Γ S(Z) s_i.
+
+        ``keep`` has shape (n_out, 1): 1 − dt Γ σ for the σ-modified law of eq. 29, 1 with s_i = 0 to freeze a
+        channel (the dead zone of CONTROL.md §7); the arithmetic is that of :meth:`adapt`.
+        """
+        np.multiply.outer(s, self.S, out=self._dW)
+        np.multiply(self._dW, dt * Gamma, out=self._dW)
+        np.multiply(self.W, keep, out=self.W)
+        np.add(self.W, self._dW, out=self.W)

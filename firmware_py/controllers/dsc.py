@@ -19,6 +19,7 @@ from firmware_py.blocks.rbf import RBFNetwork, diagonal_centres
 from firmware_py.blocks.saturation import Saturation
 from firmware_py.config import Config
 from firmware_py.controllers.base import SIGNALS, Controller
+from firmware_py.noise import dead_zone_width
 
 _O = {k: v[0] for k, v in SIGNALS.items()}
 
@@ -40,6 +41,11 @@ class DSCController(Controller):
         self.kb2sq = tuple(k * k for k in d.kb2)
         self.Gamma, self.sigma = d.network.Gamma, d.network.sigma
         self.gamma_rho, self.sigma_rho, self.rho0 = d.robust.gamma_rho, d.robust.sigma_rho, d.robust.rho0
+        # noise-robust adaptation (CONTROL.md §7), a departure from the paper's eq. 29: a dead zone of half-width δ
+        # on s, a projection of ρ̂ onto [0, rho_max]; both off in the paper's law
+        self.dead_zone = d.adaptation.dead_zone
+        self.delta = dead_zone_width(cfg)
+        self.rho_max = d.adaptation.rho_max
         self.diff = LevantDifferentiator(d.differentiator.lambda1, d.differentiator.lambda2,
                                          d.differentiator.substeps)
         self.net = RBFNetwork(
@@ -56,6 +62,8 @@ class DSCController(Controller):
         self._u = [0.0] * 3
         o = _O["s"]
         self._s_arr = self.signals[o : o + 3]  # s as an array view for the vectorised adaptive law
+        self._s_dz = np.zeros(3)  # dead zone: s_i where |s_i| > δ_i, else 0
+        self._leak = np.ones((3, 1))  # dead zone: per channel 1 − Ts Γ σ where |s_i| > δ_i, else 1 (frozen)
         self.rho = self.rho0
         self._first = True
 
@@ -133,8 +141,15 @@ class DSCController(Controller):
         # Adaptive laws (eq. 29), explicit Euler
         self._s_arr[0], self._s_arr[1], self._s_arr[2] = s[0], s[1], s[2]
         Ts = self.Ts
-        self.net.adapt(self._s_arr, self.Gamma, self.sigma, Ts)  # dŴ_i/dt = Γ (S s_i − σ Ŵ_i)
-        self.rho = rho + Ts * self.gamma_rho * (st - self.sigma_rho * rho)  # dρ̂/dt = γ_ρ (Σ s tanh(s/ε) − σ_ρ ρ̂)
+        if self.dead_zone:
+            st = self._adapt_dead_zone(s, eps, Ts)
+        else:
+            self.net.adapt(self._s_arr, self.Gamma, self.sigma, Ts)  # dŴ_i/dt = Γ (S s_i − σ Ŵ_i)
+        rho = rho + Ts * self.gamma_rho * (st - self.sigma_rho * rho)  # dρ̂/dt = γ_ρ (Σ s tanh(s/ε) − σ_ρ ρ̂)
+        rmax = self.rho_max
+        if rmax is not None:  # projection of ρ̂ onto [0, rho_max] (CONTROL.md §7; not in the paper)
+            rho = 0.0 if rho < 0.0 else (rmax if rho > rmax else rho)
+        self.rho = rho
         # Auxiliary system (eq. 23), Δτ = τ − v
         if self.saturating:
             self.aux.update(theta, t0 - v0, t1 - v1, t2 - v2, Ts)
@@ -142,6 +157,34 @@ class DSCController(Controller):
         self.diff.update(alpha, Ts)
         self._log(xd, vd)
         return tau
+
+    def _adapt_dead_zone(self, s: list[float], eps: float, Ts: float) -> float:
+        """Eq. 29 with a dead zone on s — a departure from the paper (CONTROL.md §7, README "Noise-robust adaptation").
+
+            dŴ_i/dt = Γ (S(Z) s_i − σ Ŵ_i)   while |s_i| > δ_i;   0 in the band (Ŵ_i frozen: no learning, no leakage)
+            dρ̂/dt  = γ_ρ (Σ_i s̃_i tanh(s̃_i/ε) − σ_ρ ρ̂),   s̃_i = s_i − δ_i sat(s_i/δ_i)
+
+        The network weights are updated here; returns Σ s̃ tanh(s̃/ε) for the ρ̂ law.
+        """
+        delta, sw, leak = self.delta, self._s_dz, self._leak
+        keep = 1.0 - Ts * self.Gamma * self.sigma
+        tanh = math.tanh
+        st = 0.0
+        for i in range(3):
+            si, di = s[i], delta[i]
+            if si > di:
+                sd = si - di
+            elif si < -di:
+                sd = si + di
+            else:
+                sw[i] = 0.0
+                leak[i, 0] = 1.0
+                continue
+            st += sd * tanh(sd / eps)
+            sw[i] = si
+            leak[i, 0] = keep
+        self.net.adapt_rows(sw, leak, self.Gamma, Ts)
+        return st
 
     def _log(self, xd: tuple[float, ...], vd: tuple[float, ...]) -> None:
         """Copy this step's internals into ``signals`` (3 floats per write; no allocation)."""
