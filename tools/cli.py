@@ -41,9 +41,10 @@ def _parser() -> argparse.ArgumentParser:
     pl.add_argument("--config", type=Path, default=None,
                     help="bounds from this config (default: bounds.json beside each trace, else embedded paper)")
 
-    from tools import cli_hil
+    from tools import cli_hil, cli_tune
 
     cli_hil.add_parsers(sub)
+    cli_tune.add_parsers(sub)
     return p
 
 
@@ -135,10 +136,10 @@ def main(argv: Sequence[str] | None = None) -> int:
     """Entry point of the ``omr`` console script."""
     parser = _parser()
     a = parser.parse_args(argv)  # bad arguments: argparse prints usage and exits 2
-    from tools import cli_hil
+    from tools import cli_hil, cli_tune
 
     handlers = {"sim": cmd_sim, "check-config": cmd_check_config, "describe-config": cmd_describe_config,
-                "plot": cmd_plot, **cli_hil.HANDLERS}
+                "plot": cmd_plot, **cli_hil.HANDLERS, **cli_tune.HANDLERS}
     try:
         return handlers[a.cmd](a)
     except ConfigError as e:

@@ -13,8 +13,8 @@ What the drives do to the signals, per protocol (the emulators' and codecs' arit
   feedback 13-bit rotor angle floor(φ·gear·dir/2π · 8192) mod 8192, unwrapped the shortest way (lockstep), and
   round(ω·gear·dir/2π · 60) rpm clamped to int16, read back × 2π/8192 (or 2π/60) × dir/gear.
 
-Noise (``hil.pos_noise_counts``, ``hil.vel_noise``; ODrive only, as the emulators) is drawn from numpy's generator
-per candidate: the same distribution as the emulator's, not its sequence.
+Noise (``hil.pos_noise_counts``, ``hil.vel_noise``; ODrive only, as the emulators) is drawn from one numpy generator
+for the batch, seeded with the candidates' seeds: the emulator's distribution, not its sequence.
 """
 
 from __future__ import annotations
@@ -143,7 +143,7 @@ class BatchDrives:
             self._prev_raw = np.full((K, 3), -1, np.int64)
             self.noisy = False
         seeds = list(seed) if seed is not None else [c.hil.seed for c in cfgs]
-        self._rng = [np.random.default_rng(s) for s in seeds]
+        self._rng = np.random.default_rng(seeds)  # one stream for the batch, from every candidate's seed
 
     def applied(self, tau_wheel: np.ndarray) -> np.ndarray:
         """Wheel torques the plant receives for the commanded wheel torques (K, 3)."""
@@ -163,11 +163,8 @@ class BatchDrives:
             counts = phi * k * self.cpr
             vel = omega * k
             if self.noisy:
-                for j, g in enumerate(self._rng):
-                    if self.pos_noise[j, 0] > 0:
-                        counts[j] += g.normal(0.0, self.pos_noise[j, 0], 3)
-                    if self.vel_noise[j, 0] > 0:
-                        vel[j] += g.normal(0.0, self.vel_noise[j, 0], 3)
+                counts = counts + self.pos_noise * self._rng.standard_normal((self.K, 3))
+                vel = vel + self.vel_noise * self._rng.standard_normal((self.K, 3))
             pos = (np.rint(counts) / self.cpr).astype(np.float32).astype(float)
             vel32 = vel.astype(np.float32).astype(float)
             return pos * TWO_PI * self.speed_scale, vel32 * TWO_PI * self.speed_scale
