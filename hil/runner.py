@@ -36,7 +36,7 @@ from firmware_py.controllers import SIGNALS, make_controller
 from firmware_py.controllers.base import N_SIGNALS
 from firmware_py.estimator import StateEstimator, WheelStateEstimator
 from firmware_py.loop import TELEMETRY_COLUMNS, ControlLoop, LoopResult
-from firmware_py.metrics import TRACE_COLUMNS, run_metrics, write_metrics, write_trace
+from firmware_py.metrics import TRACE_COLUMNS, effort_metrics, run_metrics, write_metrics, write_trace
 from firmware_py.safety import SafetySupervisor, install_signal_handlers
 from firmware_py.timing import realtime_setup, realtime_teardown
 from hil.errors import HILSetupError
@@ -232,9 +232,10 @@ def run_hil(cfg: Config, o: HILOptions) -> tuple[dict[str, Any], int]:
         write_metrics(out / "metrics.json", metrics)
         write_trace(out / "trace.csv", TRACE_COLUMNS + EXTRA_COLUMNS + EST_COLUMNS, table)
     if o.figures:
-        from tools import figures
+        from tools import effort_figures, figures
 
         figures.plot_dir(out, cfg)
+        effort_figures.from_telemetry(out, o.controller, res.telemetry, cfg, metrics)
     # 0: the run completed; 1: a safety stop (or SIGINT/SIGTERM) ended it early
     return metrics, (0 if safety.stop_reason == "completed" else 1)
 
@@ -358,6 +359,8 @@ def _outputs(cfg: Config, o: HILOptions, name: str, res: LoopResult, hist: np.nd
 
     c = cfg.constraints
     m = run_metrics(name, t, x1, x2, s("x1d"), tau, s("v"), c.kc1, c.kc2, c.tau_min, c.tau_max, cfg.sim.Ts)
+    m["effort"] = effort_metrics(tau, s("v"), s("rho_hat")[:, 0] if name != "pd" else None, c.tau_min, c.tau_max,
+                                 cfg.sim.Ts, cfg.metrics.transient_s)  # every cycle, not the trace (issue 7)
     m["loop"] = res.timing
     ph = tel[:, _C["us_collect"] : _C["us_collect"] + 4]
     m["loop"]["phase_us"] = {

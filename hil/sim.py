@@ -16,7 +16,7 @@ import numpy as np
 from firmware_py.config import Config
 from firmware_py.controllers import SIGNALS, Controller, make_controller
 from firmware_py.controllers.base import N_SIGNALS
-from firmware_py.metrics import TRACE_COLUMNS, run_metrics, write_metrics, write_trace
+from firmware_py.metrics import TRACE_COLUMNS, effort_metrics, run_metrics, write_metrics, write_trace
 from firmware_py.model import WHEEL_ANGLES
 from hil.plant import RigidBodyPlant
 
@@ -105,6 +105,10 @@ def simulate(cfg: Config, controller: str | Controller, duration: float | None =
         ctrl.name, res_t, res_x1, res_x2, log[:, o_xd : o_xd + 3], log[:, o_tau : o_tau + 3],
         log[:, o_v : o_v + 3], c.kc1, c.kc2, c.tau_min, c.tau_max, Ts,
     )
+    o_rho = SIGNALS["rho_hat"][0] + 7
+    metrics["effort"] = effort_metrics(log[:, o_tau : o_tau + 3], log[:, o_v : o_v + 3],
+                                       log[:, o_rho] if hasattr(ctrl, "rho") else None, c.tau_min, c.tau_max, Ts,
+                                       cfg.metrics.transient_s)
     metrics["stopped"] = ctrl.breach
     metrics["stop_reason"] = ctrl.breach_reason
     metrics["wall_s"] = wall

@@ -67,13 +67,15 @@ def cmd_sim(a: argparse.Namespace) -> int:
         folder = write_run(res, a.out, cfg.sim.trace_every)
         results.append((res, folder))
     if not a.no_figures:
-        from tools import figures
+        from tools import effort_figures, figures
 
         for res, folder in results:
             figures.run_figures(cfg, res, folder)
+            effort_figures.from_sim(folder, cfg, res)
         if len(results) > 1:
             figures.comparison_figures(cfg, [r for r, _ in results], a.out)
     print(summary_table([r.metrics for r, _ in results]))
+    print(effort_table([r.metrics for r, _ in results]))
     for res, folder in results:
         print(f"{res.controller}: {folder}/metrics.json, trace.csv" + ("" if a.no_figures else ", *.png"))
     if not a.no_figures and len(results) > 1:
@@ -102,6 +104,27 @@ def summary_table(ms: Sequence[dict]) -> str:
             f"{m['violation_time_s']['x2']:>9.3f} {v3(m['max_abs_torque'], '%5.2f'):<17} "
             f"{v3(m['max_abs_demand'], '%6.2f'):<20} {v3(fe, '%7.2f'):<24}"
         )
+    return "\n".join(rows)
+
+
+def effort_table(ms: Sequence[dict]) -> str:
+    """The ``effort`` blocks of metrics dicts, one row per run (after ``metrics.transient_s``)."""
+
+    def v3(x: Sequence[float | None] | None, fmt: str, k: float = 1.0) -> str:
+        return " ".join("   —  " if e is None else fmt % (k * e) for e in (x or [None] * 3))
+
+    if not ms or "effort" not in ms[0]:
+        return ""
+    tr = ms[0]["effort"]["transient_s"]
+    head = (f"{'effort t>' + format(tr, 'g') + ' s':<14} {'tau rms N·m (wheels)':<24} {'Σ|Δτ| per s N·m/s':<26} "
+            f"{'at ±tau_max %':<23} {'rho_hat end':>11}")
+    rows = [head, "-" * len(head)]
+    for m in ms:
+        e = m["effort"]
+        rho = e.get("rho_hat_final")
+        rows.append(f"{m['controller']:<14} {v3(e['tau_rms'], '%6.3f'):<24} {v3(e['tv_rate'], '%8.2f'):<26} "
+                    f"{v3(e['saturation_fraction'], '%6.2f', 100.0):<23} "
+                    f"{'—' if rho is None else format(rho, '.4g'):>11}")
     return "\n".join(rows)
 
 

@@ -63,7 +63,7 @@ def _check_faults(path: Path | None) -> None:
 def cmd_hil(a: argparse.Namespace) -> int:
     from firmware_py.config import load_config
     from hil.runner import HILOptions, run_hil
-    from tools.cli import summary_table
+    from tools.cli import effort_table, summary_table
 
     _duration(a.duration)
     cfg = load_config(a.config)
@@ -73,6 +73,7 @@ def cmd_hil(a: argparse.Namespace) -> int:
                    log_format=a.log_format, port=a.port)
     m, rc = run_hil(cfg, o)
     print(summary_table([m]))
+    print(effort_table([m]))
     lp, cn, es, sf = m["loop"], m["can"], m["estimator"], m["safety"]
     print(f"loop: {lp['clock']} {lp['rate_hz']:.0f} Hz, {lp['deadline_misses']} deadline misses, "
           f"jitter p50/p99 {lp['jitter_us']['p50']:.0f}/{lp['jitter_us']['p99']:.0f} µs, "
