@@ -54,6 +54,21 @@ def add_parsers(sub: Any) -> None:
     r.add_argument("--no-figures", action="store_true")
 
 
+def _command_line(a: argparse.Namespace, space: Path) -> str:
+    """The ``omr tune`` command these options amount to (for the headers of best.yaml and report.md)."""
+    parts = ["omr", "tune"]
+    if a.config is not None:
+        parts += ["--config", str(a.config)]
+    parts += ["--space", str(space), "--trials", str(a.trials)]
+    for opt, val, default in (("--protocol", a.protocol, None), ("--robust", a.robust, 0),
+                              ("--quantile", a.quantile, None), ("--duration", a.duration, None),
+                              ("--sampler", a.sampler, "tpe"), ("--seed", a.seed, 0), ("--study", a.study, "omr-tune"),
+                              ("--storage", a.storage, None), ("--out", a.out, Path("out/tune"))):
+        if val != default:
+            parts += [opt, str(val)]
+    return " ".join(shlex.quote(x) for x in parts)
+
+
 def cmd_tune(a: argparse.Namespace) -> int:
     from tools.cli import UsageError
     from tools.tune import TuneError, TuneOptions, run_tune
@@ -68,7 +83,7 @@ def cmd_tune(a: argparse.Namespace) -> int:
                     study=a.study, robust=a.robust, quantile=a.quantile, protocols=protocols,
                     duration=a.duration, batch=a.batch, sampler=a.sampler, seed=a.seed,
                     progress=False if a.no_progress else None,
-                    command="omr " + " ".join(shlex.quote(x) for x in sys.argv[1:]))
+                    command=_command_line(a, space))
     try:
         r = run_tune(o)
     except TuneError as e:

@@ -2,8 +2,6 @@
 
 from __future__ import annotations
 
-import shlex
-import sys
 from pathlib import Path
 from typing import Any
 
@@ -54,7 +52,7 @@ def write_outputs(study: Any, base: Config, space: Space, o: TuneOptions, rate: 
     (out / "pareto").mkdir(exist_ok=True)
     for f in (out / "pareto").glob("trial_*.yaml"):
         f.unlink()
-    cmd = o.command or "omr tune " + " ".join(shlex.quote(a) for a in sys.argv[1:])
+    cmd = o.command or f"omr tune --config {base.source} --space {o.space} --trials {o.trials}"
     for t in front:
         cfg = space.apply(base, t.params)
         head = [f"omr tune: Pareto trial {t.number} of study {study.study_name!r} (values tagged [tuned] differ",
