@@ -454,7 +454,7 @@ def _replace_source(cfg: Config, source: str) -> Config:
 
 
 def load_config(path: str | Path | None = None) -> Config:
-    """Load and validate a YAML config file (``None``: the embedded paper scenario)."""
+    """Load and validate a YAML config file (``None``: the embedded default, config/default.yaml)."""
     if path is None:
         path = default_config_path()
     path = Path(path)
@@ -463,12 +463,13 @@ def load_config(path: str | Path | None = None) -> Config:
 
 
 def default_config_path() -> Path:
-    """The embedded default: the paper scenario (config/paper.yaml beside the package, or packaged)."""
+    """The embedded default: the paper scenario tuned for measured signals (config/default.yaml beside the package,
+    or packaged); config/paper.yaml is the paper's own law and gains."""
     here = Path(__file__).resolve().parent
-    for cand in (here.parent / "config" / "paper.yaml", here / "data" / "paper.yaml"):
+    for cand in (here.parent / "config" / "default.yaml", here / "data" / "default.yaml"):
         if cand.is_file():
             return cand
-    raise ConfigError(["config/paper.yaml not found: pass --config FILE"])
+    raise ConfigError(["config/default.yaml not found: pass --config FILE"])
 
 
 def to_dict(obj: Any) -> Any:

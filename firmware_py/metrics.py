@@ -102,7 +102,7 @@ def effort_metrics(
     """
     n = len(tau)
     assert tau.shape == (n, 3) and v.shape == (n, 3)
-    k0 = min(n, int(math.ceil(transient_s / Ts - 1e-9)))
+    k0 = min(n, math.ceil(transient_s / Ts - 1e-9))
     w = tau[k0:]
     m = len(w)
     out: dict[str, Any] = {"transient_s": float(transient_s), "window_s": float(m * Ts)}

@@ -21,7 +21,8 @@ from firmware_py.config import Config
 
 
 def kalman_steady_state(dt: float, accel_psd: float, angle_sigma: float, speed_sigma: float | None,
-                        p_speed0: float = 0.25, tol: float = 1e-13, max_iter: int = 200_000) -> tuple[float, float, float]:
+                        p_speed0: float = 0.25, tol: float = 1e-13,
+                        max_iter: int = 200_000) -> tuple[float, float, float]:
     """Steady-state posterior covariance (P00, P01, P11) of one wheel's filter at period ``dt``.
 
     F = [[1, dt], [0, 1]], Q = q [[dt³/3, dt²/2], [dt²/2, dt]], H = I (angle and speed) or [1, 0] (angle only,

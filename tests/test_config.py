@@ -32,7 +32,7 @@ def test_paper_config_loads_with_the_spec_values():
 
 def test_controller_section_has_no_friction():
     # the controller's nominal model must not know the friction c (the network learns it)
-    assert "c" not in {p.split(".")[-1] for p, _, _ in walk(type(load_config().robot))}
+    assert "c" not in {p.split(".")[-1] for p, _, _ in walk(type(load_config(PAPER).robot))}
 
 
 def _problems(mutate) -> list[str]:

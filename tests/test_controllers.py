@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import tracemalloc
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -12,10 +13,12 @@ from firmware_py.controllers import CONTROLLERS, make_controller
 from firmware_py.model import input_matrix_inv
 from hil.sim import simulate
 
+PAPER_YAML = Path(__file__).resolve().parents[1] / "config" / "paper.yaml"  # the paper's scenario and law
+
 
 @pytest.fixture(scope="module")
 def cfg():
-    return load_config()
+    return load_config(PAPER_YAML)
 
 
 @pytest.fixture(scope="module")

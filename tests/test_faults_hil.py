@@ -25,6 +25,8 @@ from firmware_py.config import load_config
 from hil.faults import load_faults
 from hil.runner import HILOptions, run_hil
 
+PAPER_YAML = Path(__file__).resolve().parents[1] / "config" / "paper.yaml"  # the paper's scenario and law
+
 ROOT = Path(__file__).resolve().parents[1]
 FAULTS = ROOT / "config" / "faults"
 DURATION = 8.0  # s of simulated time per run (issue #4: keep runs short; faults at 5 s)
@@ -47,7 +49,7 @@ STOP_DETAIL = {
 
 @pytest.fixture(scope="module")
 def cfg():
-    return load_config()
+    return load_config(PAPER_YAML)
 
 
 class _Runs:

@@ -13,13 +13,15 @@ from firmware_py.config import load_config
 from hil.runner import HILOptions, run_hil
 from hil.sim import simulate
 
+PAPER_YAML = Path(__file__).resolve().parents[1] / "config" / "paper.yaml"  # the paper's scenario and law
+
 ROOT = Path(__file__).resolve().parents[1]
 PUBLIC_DBC = ROOT.parent / "shared" / "data" / "odrive-cansimple.dbc"
 
 
 @pytest.fixture(scope="module")
 def cfg():
-    return load_config()
+    return load_config(PAPER_YAML)
 
 
 @pytest.fixture(scope="module")

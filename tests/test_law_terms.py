@@ -17,6 +17,7 @@ from firmware_py.blocks.differentiator import LevantDifferentiator
 from firmware_py.config import ConfigError, load_config, parse_config, to_dict
 from firmware_py.controllers import make_controller
 from firmware_py.estimator import StateEstimator, WheelStateEstimator
+from firmware_py.model import input_matrix_inv
 from firmware_py.noise import dead_zone_width, estimator_velocity_sigma, kalman_steady_state
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -88,6 +89,7 @@ def test_step2_law_with_lambda_psi_network_and_robust_term():
     u = np.array([-0.17533150920447624, 0.36590148974153724, -0.19578679626820114])
     # v_i = 2/(3 b1) (−sin(θ+α_i) u0 + cos(θ+α_i) u1) + u2/(3 b2), b1 = 0.4, b2 = 2/11
     v = np.array([0.31001262085806525, -0.6077277902283009, -0.7791122101048709])
+    np.testing.assert_allclose(input_matrix_inv(0.3, c.cfg.robot.params()) @ u, v, rtol=1e-12)  # the two agree
     np.testing.assert_allclose(c.v, v, rtol=1e-12)
     np.testing.assert_allclose(tau, v, rtol=1e-12)  # |v| < 1 N·m: no saturation
     # the same v without the k3 λ term would be [0.39304, −0.60143, −1.00594] (a dropped k3 λ moves v by 0.08,

@@ -2,16 +2,20 @@
 
 from __future__ import annotations
 
+from pathlib import Path
+
 import numpy as np
 import pytest
 
 from firmware_py.config import load_config, parse_config, to_dict
 from hil.sim import simulate
 
+PAPER_YAML = Path(__file__).resolve().parents[1] / "config" / "paper.yaml"  # the paper's scenario and law
+
 
 @pytest.fixture(scope="module")
 def cfg():
-    return load_config()
+    return load_config(PAPER_YAML)
 
 
 @pytest.fixture(scope="module")

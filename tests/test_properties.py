@@ -249,7 +249,7 @@ def test_load_config_on_arbitrary_bytes_raises_only_config_error(tmp_path_factor
 # whatever a controller outputs, the clamp keeps |τ| within its limit
 # --------------------------------------------------------------------------------------------------
 
-_CFG = load_config()
+_CFG = load_config(PAPER)
 #: paper config: τ ∈ [−tau_min, tau_max] = [−1, 1] N·m per wheel (config/paper.yaml constraints)
 TAU_LO = np.array(_CFG.constraints.tau_min)
 TAU_HI = np.array(_CFG.constraints.tau_max)

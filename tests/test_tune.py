@@ -198,7 +198,7 @@ def test_two_workers_share_one_postgresql_study(short, tmp_path, postgres):
     procs = [subprocess.Popen([*cmd, "--out", str(tmp_path / f"w{i}")], stdout=subprocess.PIPE,
                               stderr=subprocess.PIPE, text=True) for i in range(2)]
     outs = [p.communicate(timeout=600) for p in procs]
-    for p, (o, e) in zip(procs, outs):
+    for p, (_o, e) in zip(procs, outs):
         assert p.returncode == 0, e[-2000:]
     st = optuna.load_study(study_name="shared", storage=postgres)
     done = [t for t in st.trials if t.state == optuna.trial.TrialState.COMPLETE]

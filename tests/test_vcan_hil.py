@@ -5,18 +5,22 @@ Marked ``vcan``: skipped where vcan0 is absent; ``.ci/run`` runs them inside Use
 
 from __future__ import annotations
 
+from pathlib import Path
+
 import can
 import pytest
 
 from firmware_py.config import load_config
 from hil.runner import HILOptions, run_hil
 
+PAPER_YAML = Path(__file__).resolve().parents[1] / "config" / "paper.yaml"  # the paper's scenario and law
+
 pytestmark = pytest.mark.vcan
 
 
 @pytest.mark.parametrize("protocol", ["odrive", "dji"])
 def test_lockstep_hil_on_vcan_two_processes(tmp_path, protocol):
-    cfg = load_config()
+    cfg = load_config(PAPER_YAML)
     m, rc = run_hil(cfg, HILOptions(protocol=protocol, bus="socketcan", channel="vcan0", clock="lockstep",
                                     duration=3.0, out=tmp_path, figures=False))
     assert rc == 0 and m["safety"]["stop_reason"] == "completed", (m["safety"], m["loop"], m["can"])
@@ -43,7 +47,7 @@ def test_plant_process_heartbeats_come_from_the_kernel_broadcast_manager(tmp_pat
     from drivers.protocol import get_protocol
     from hil.plant_sim import wheel_configs
 
-    cfg = load_config()
+    cfg = load_config(PAPER_YAML)
     cfg_file = tmp_path / "paper.yaml"
     cfg_file.write_text((__import__("pathlib").Path(__file__).resolve().parents[1] / "config" / "paper.yaml")
                         .read_text())

@@ -17,8 +17,8 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from firmware_py.config import load_config  # noqa: E402
-from tools.batch.evaluate import evaluate, evaluate_many, make_pool  # noqa: E402
+from firmware_py.config import load_config
+from tools.batch.evaluate import evaluate, evaluate_many, make_pool
 
 
 def main() -> None:

@@ -9,12 +9,15 @@ from __future__ import annotations
 import argparse
 import gc
 import time
+from pathlib import Path
 
 import numpy as np
 
 from firmware_py.config import load_config
 from firmware_py.controllers import CONTROLLERS, make_controller
 from hil.sim import simulate
+
+PAPER_YAML = Path(__file__).resolve().parents[1] / "config" / "paper.yaml"  # the paper's scenario and law
 
 
 def time_steps(name: str, cfg, t: np.ndarray, X1: np.ndarray, X2: np.ndarray) -> np.ndarray:
@@ -75,7 +78,7 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__)
     ap.add_argument("--steps", type=int, default=20000)
     a = ap.parse_args()
-    cfg = load_config()
+    cfg = load_config(PAPER_YAML)
     r = simulate(cfg, "blf-dsc", duration=a.steps * cfg.sim.Ts)
     t, X1, X2 = r.t.copy(), r.x1.copy(), r.x2.copy()
     period_us = cfg.sim.Ts * 1e6

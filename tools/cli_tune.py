@@ -27,7 +27,8 @@ def add_parsers(sub: Any) -> None:
     t.add_argument("--trials", type=int, required=True, help="trials in the study (its total, over all workers)")
     t.add_argument("--jobs", type=int, default=os.cpu_count() or 1, help="evaluation processes (default: cores)")
     t.add_argument("--storage", default=None,
-                   help="Optuna RDB URL shared by workers (e.g. postgresql://user@host/db); default sqlite DIR/study.db")
+                   help="Optuna RDB URL shared by workers (e.g. postgresql://user@host/db); "
+                        "default sqlite DIR/study.db")
     t.add_argument("--study", default="omr-tune", help="study name (default omr-tune)")
     t.add_argument("--out", type=Path, default=Path("out/tune"), help="output folder (default out/tune)")
     t.add_argument("--robust", type=int, default=0, metavar="K",

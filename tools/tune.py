@@ -52,7 +52,7 @@ from firmware_py.config import Config, load_config, to_dict
 from firmware_py.schema import ConfigError
 from tools.batch.evaluate import evaluate_many, make_pool
 from tools.robust import figures_of, sample_configs
-from tools.tune_space import Space, load_space
+from tools.tune_space import load_space
 
 OBJECTIVES = ("tracking_error", "tv_rate", "margin")
 DIRECTIONS = ("minimize", "minimize", "maximize")

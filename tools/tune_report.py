@@ -108,7 +108,7 @@ def _markdown(r: dict[str, Any], baseline: Any, best: Any) -> str:
                   f"**{tp['evaluations_per_minute']:.0f} evaluations per minute**.", ""]
     if best is not None:
         lines += ["## Best (chosen Pareto trial) vs baseline", "",
-                  "| | baseline (trial %s) | best (trial %d) |" % (baseline.number if baseline else "—", best.number),
+                  f"| | baseline (trial {baseline.number if baseline else '—'}) | best (trial {best.number}) |",
                   "|---|---|---|"]
         for i, n in enumerate(OBJECTIVES):
             b = f"{baseline.values[i]:.4g}" if baseline is not None and baseline.values else "—"

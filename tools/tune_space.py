@@ -78,7 +78,7 @@ class Space:
                 out[p.name] = v if v in p.choices else p.choices[0]
             else:
                 v = min(max(v, p.low), p.high)
-                out[p.name] = int(round(v)) if p.kind == "int" else float(v)
+                out[p.name] = round(v) if p.kind == "int" else float(v)
         return out
 
     def apply(self, base: Config, values: dict[str, Any]) -> Config:

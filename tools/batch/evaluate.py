@@ -89,7 +89,7 @@ def evaluate(cfgs: Sequence[Config], controller: str = "blf-dsc", duration: floa
                                                                  lambda c: c.sim.horizon))
     n = round(horizon / Ts)
     transient = float(shared(cfgs, "metrics.transient_s", lambda c: c.metrics.transient_s))  # type: ignore[arg-type]
-    k_tr = min(n, int(math.ceil(transient / Ts - 1e-9)))
+    k_tr = min(n, math.ceil(transient / Ts - 1e-9))
     # the scalar filter builds F, B, Q for 1 ms and rebuilds them when the period moves by > 2 %
     dt_model = 1e-3 if abs(Ts - 1e-3) <= 0.02 * 1e-3 else Ts
     plant = BatchPlant(cfgs)
