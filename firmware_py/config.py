@@ -14,6 +14,7 @@ from dataclasses import dataclass, field, fields, is_dataclass
 from pathlib import Path
 from typing import Any
 
+from drivers.bus import BUS_INTERFACES
 from firmware_py.model import RobotParams
 from firmware_py.safety import SafetyConfig, safety_problems
 from firmware_py.schema import ConfigError, Vec3, param, parse_section, read_yaml_mapping, section
@@ -114,13 +115,29 @@ class LemniscateConfig:
 
 
 @dataclass(frozen=True)
+class WaypointsConfig:
+    """Waypoints from a CSV file (t, x, y, θ per line), interpolated; firmware_py/waypoints.py."""
+
+    file: str = param("", "CSV of t [s], x [m], y [m], theta [rad], one waypoint per line (header optional); a "
+                      "relative path is relative to the config file")
+    interpolation: str = param("pchip", "pchip: C1 shape-preserving cubic (Fritsch–Carlson), ẋ1d continuous, zero "
+                               "at both ends; linear: ẋ1d = the segment's slope (steps at the waypoints)",
+                               choices=("pchip", "linear"))
+
+
+@dataclass(frozen=True)
 class ReferenceConfig:
     """Desired trajectory x1d(t); `kind` names which of the sub-sections is used."""
 
-    kind: str = param("sinusoid", "trajectory type", choices=("sinusoid", "circle", "lemniscate"))
+    kind: str = param("sinusoid", "trajectory type", choices=("sinusoid", "circle", "lemniscate", "waypoints"))
     sinusoid: SinusoidConfig = section(SinusoidConfig)
     circle: CircleConfig = section(CircleConfig)
     lemniscate: LemniscateConfig = section(LemniscateConfig)
+    waypoints: WaypointsConfig = section(WaypointsConfig)
+
+    def __post_init__(self) -> None:
+        if self.kind == "waypoints" and not self.waypoints.file:
+            raise ValueError("reference.waypoints.file: required when reference.kind is waypoints")
 
 
 @dataclass(frozen=True)
@@ -277,10 +294,14 @@ class MotorsConfig:
 class BusConfig:
     """The CAN bus (python-can interface)."""
 
-    interface: str = param("virtual", "python-can interface", choices=("virtual", "socketcan", "socketcand"))
-    channel: str = param("vcan0", "interface channel (can0 on the robot; vcan0 or a virtual bus name in HIL)")
-    bitrate: int = param(1_000_000, "nominal bit rate (bus-load figures; the kernel sets the real one)", "bit/s",
-                         gt=0)
+    interface: str = param("virtual", "python-can interface (any of python-can's names: socketcan on the robot, "
+                           "virtual/socketcand in HIL, pcan, slcan, kvaser, gs_usb…), or from-can-config: interface, "
+                           "channel and bitrate from python-can's own configuration (~/can.conf, CAN_INTERFACE, "
+                           "CAN_CHANNEL)", choices=BUS_INTERFACES)
+    channel: str = param("vcan0", "interface channel (can0 on the robot; vcan0 or a virtual bus name in HIL; "
+                         "PCAN_USBBUS1 for pcan, /dev/ttyACM0 for slcan…)")
+    bitrate: int = param(1_000_000, "bit rate: set on the adapter by interfaces that own it (pcan, kvaser, slcan…); "
+                         "socketcan: the link's (ip link), used for bus-load figures", "bit/s", gt=0)
     host: str = param("127.0.0.1", "socketcand hub address (loopback only)")
     port: int = param(29536, "socketcand hub TCP port (0: pick a free one)", "", ge=0, le=65535)
 
@@ -358,6 +379,7 @@ def _feasibility(cfg: Config) -> list[str]:
     ref = make_reference(cfg.reference)
     A0, A1 = ref.bounds()
     c, d = cfg.constraints, cfg.dsc
+    problems += ref.problems(c.kc1, c.kc2)  # a reference's own per-point checks (waypoint file lines)
     for i, ax in enumerate(("x", "y", "theta")):
         if c.kc1[i] <= A0[i]:
             problems.append(
@@ -441,10 +463,25 @@ def parse_config(data: Any, source: str = "<mapping>") -> Config:
     if problems or cfg is None:
         raise ConfigError(problems or ["the top level: invalid configuration"])
     cfg = _replace_source(cfg, source)
+    cfg = _resolve_files(cfg, source)
     problems = _feasibility(cfg)
     if problems:
         raise ConfigError(problems)
     return cfg
+
+
+def _resolve_files(cfg: Config, source: str) -> Config:
+    """Files named in the config, relative to the config file's folder (absolute afterwards)."""
+    from dataclasses import replace
+
+    wp = cfg.reference.waypoints
+    if not wp.file:
+        return cfg
+    src = Path(source)
+    base = src.parent if src.is_file() else Path.cwd()
+    f = Path(wp.file).expanduser()
+    f = f if f.is_absolute() else (base / f).resolve()
+    return replace(cfg, reference=replace(cfg.reference, waypoints=replace(wp, file=str(f))))
 
 
 def _replace_source(cfg: Config, source: str) -> Config:
@@ -454,7 +491,7 @@ def _replace_source(cfg: Config, source: str) -> Config:
 
 
 def load_config(path: str | Path | None = None) -> Config:
-    """Load and validate a YAML config file (``None``: the embedded default, config/default.yaml)."""
+    """Load and validate a YAML config file (``None``: the embedded default, :func:`default_config_path`)."""
     if path is None:
         path = default_config_path()
     path = Path(path)
@@ -462,14 +499,30 @@ def load_config(path: str | Path | None = None) -> Config:
     return parse_config(data, source=str(path))
 
 
-def default_config_path() -> Path:
-    """The embedded default: the paper scenario tuned for measured signals (config/default.yaml beside the package,
-    or packaged); config/paper.yaml is the paper's own law and gains."""
+#: the file under config/ that is the embedded default (``omr sim`` without --config): the paper scenario tuned for
+#: measured signals; config/paper.yaml keeps the paper's own law and gains
+DEFAULT_CONFIG_NAME = "default.yaml"
+
+
+def shipped_config(name: str) -> Path:
+    """A file shipped under ``config/`` (e.g. ``paper.yaml``, ``faults/bus-silence.yaml``).
+
+    One lookup for every layout: an installed wheel carries ``config/`` as ``firmware_py/configs/`` (the package
+    ``firmware_py.configs``, pyproject.toml); a source checkout or an editable install has ``config/`` beside
+    the packages.
+    """
     here = Path(__file__).resolve().parent
-    for cand in (here.parent / "config" / "default.yaml", here / "data" / "default.yaml"):
+    candidates = [here / "configs" / name, here.parent / "config" / name]
+    for cand in candidates:
         if cand.is_file():
             return cand
-    raise ConfigError(["config/default.yaml not found: pass --config FILE"])
+    raise ConfigError([f"config/{name} not found in this installation ({', '.join(map(str, candidates))}): "
+                       "pass --config FILE"])
+
+
+def default_config_path() -> Path:
+    """The embedded default (``DEFAULT_CONFIG_NAME`` under config/, in a checkout or in the installed wheel)."""
+    return shipped_config(DEFAULT_CONFIG_NAME)
 
 
 def to_dict(obj: Any) -> Any:

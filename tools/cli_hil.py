@@ -7,6 +7,8 @@ import json
 from pathlib import Path
 from typing import Any
 
+from drivers.canlog import LOG_FORMATS
+
 BUSES = ("virtual", "socketcand", "socketcan")
 PROTOCOLS = ("odrive", "dji")
 CLOCKS = ("lockstep", "realtime")
@@ -24,9 +26,12 @@ def add_parsers(sub: Any) -> None:
     h.add_argument("--duration", type=float, default=None, help="run length [s] (default: sim.horizon)")
     h.add_argument("--faults", type=Path, default=None, help="fault-injection scenario (config/faults/*.yaml)")
     h.add_argument("--out", type=Path, default=Path("out/hil"))
-    h.add_argument("--log-format", choices=("blf", "asc"), default="blf", help="CAN log format")
+    h.add_argument("--log-format", choices=LOG_FORMATS, default="blf",
+                   help="CAN log format, python-can's (log: candump -L; mf4 needs the mf4 extra)")
     h.add_argument("--port", type=int, default=None, help="socketcand hub port (default: a free one)")
     h.add_argument("--no-figures", action="store_true")
+    h.add_argument("--mcap", action="store_true",
+                   help="also write run.mcap: trace and CAN frames in one file for Foxglove (the mcap extra)")
 
     p = sub.add_parser("plant", help="the plant simulator alone, answering on the bus as the motor drivers")
     p.add_argument("--config", type=Path, required=True)
@@ -60,18 +65,53 @@ def _check_faults(path: Path | None) -> None:
         load_faults(path)  # ConfigError → exit 2 before anything starts
 
 
+def _check_log_format(fmt: str) -> None:
+    from drivers.canlog import CanLogError, check_format
+    from tools.cli import UsageError
+
+    try:
+        check_format(fmt)
+    except CanLogError as e:
+        raise UsageError(f"--log-format: {e}") from None
+
+
+def _check_mcap() -> None:
+    from tools.cli import UsageError
+    from tools.mcapfile import McapMissingError, check_available
+
+    try:
+        check_available()
+    except McapMissingError as e:
+        raise UsageError(str(e)) from None
+
+
+def _write_mcap(cfg: Any, o: Any) -> None:
+    from hil.runner import effective_config
+    from tools.mcapfile import write_run_mcap
+
+    folder = o.out / o.controller
+    n = write_run_mcap(folder / "run.mcap", effective_config(cfg, o), folder / f"can.{o.log_format}",
+                       folder / "trace.csv")
+    print(f"mcap: {folder}/run.mcap (" + ", ".join(f"{k} {v}" for k, v in n.items()) + " messages)")
+
+
 def cmd_hil(a: argparse.Namespace) -> int:
     from firmware_py.config import load_config
     from hil.runner import HILOptions, run_hil
     from tools.cli import effort_table, summary_table
 
     _duration(a.duration)
+    _check_log_format(a.log_format)
+    if a.mcap:
+        _check_mcap()
     cfg = load_config(a.config)
     _check_faults(a.faults)
     o = HILOptions(controller=a.controller, bus=a.bus, channel=a.channel, protocol=a.protocol, clock=a.clock,
                    duration=a.duration, faults=a.faults, out=a.out, figures=not a.no_figures,
                    log_format=a.log_format, port=a.port)
     m, rc = run_hil(cfg, o)
+    if a.mcap:
+        _write_mcap(cfg, o)
     print(summary_table([m]))
     print(effort_table([m]))
     lp, cn, es, sf = m["loop"], m["can"], m["estimator"], m["safety"]

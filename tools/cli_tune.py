@@ -11,9 +11,9 @@ from typing import Any
 
 
 def _default_space() -> Path:
-    from firmware_py.config import default_config_path
+    from firmware_py.config import shipped_config
 
-    return default_config_path().parent / "tuning.yaml"
+    return shipped_config("tuning.yaml")
 
 
 def add_parsers(sub: Any) -> None:
