@@ -20,7 +20,8 @@ from firmware_py.schema import json_schema, walk
 jsonschema = pytest.importorskip("jsonschema")
 
 ROOT = Path(__file__).resolve().parents[1]
-SHIPPED = sorted((ROOT / "config").glob("*.yaml"))  # config/faults/*.yaml are fault scenarios, another schema
+# config/faults/*.yaml are fault scenarios and config/tuning.yaml is omr tune's search space: other schemas
+SHIPPED = sorted(p for p in (ROOT / "config").glob("*.yaml") if p.name != "tuning.yaml")
 
 
 @pytest.fixture(scope="module")
