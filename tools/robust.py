@@ -159,16 +159,25 @@ def run_robust(cfg: Config, samples: int, seed: int, out: Path, jobs: int | None
         "per_sample": [{"draw": d, "figures": f} for d, f in zip(draws, figs)],
     }
     out.mkdir(parents=True, exist_ok=True)
-    (out / "robust.json").write_text(json.dumps(summary, indent=2, allow_nan=False, default=_json_default) + "\n")
+    dump_json(out / "robust.json", summary)
     if figures:
         _figure(summary, out / "robust.png")
     return summary
 
 
-def _json_default(o: Any) -> Any:
-    if isinstance(o, float) and not math.isfinite(o):
-        return None
-    raise TypeError(type(o))
+def dump_json(path: Path, data: Any) -> None:
+    """JSON without NaN/Inf (null instead: a run that stopped before the transient has no effort figures)."""
+    path.write_text(json.dumps(_finite(data), indent=2, allow_nan=False) + "\n", encoding="utf-8")
+
+
+def _finite(x: Any) -> Any:
+    if isinstance(x, float):
+        return x if math.isfinite(x) else None
+    if isinstance(x, dict):
+        return {k: _finite(v) for k, v in x.items()}
+    if isinstance(x, (list, tuple)):
+        return [_finite(v) for v in x]
+    return x
 
 
 def _figure(s: dict[str, Any], path: Path) -> None:

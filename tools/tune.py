@@ -35,7 +35,6 @@ values, always trial 0 of a new study): the one whose least improvement over the
 
 from __future__ import annotations
 
-import json
 import math
 import os
 import socket
@@ -51,7 +50,7 @@ import yaml
 from firmware_py.config import Config, load_config, to_dict
 from firmware_py.schema import ConfigError
 from tools.batch.evaluate import evaluate_many, make_pool
-from tools.robust import figures_of, sample_configs
+from tools.robust import dump_json, figures_of, sample_configs
 from tools.tune_space import load_space
 
 OBJECTIVES = ("tracking_error", "tv_rate", "margin")
@@ -347,23 +346,4 @@ def _yaml_lines(d: dict[str, Any], b: dict[str, Any] | None, indent: int) -> lis
     return out
 
 
-def report_json_default(o: Any) -> Any:
-    if isinstance(o, float):
-        return None
-    if isinstance(o, Path):
-        return str(o)
-    raise TypeError(type(o))
-
-
-def dump_json(path: Path, data: Any) -> None:
-    path.write_text(json.dumps(_finite(data), indent=2, allow_nan=False, default=report_json_default) + "\n")
-
-
-def _finite(x: Any) -> Any:
-    if isinstance(x, float):
-        return x if math.isfinite(x) else None
-    if isinstance(x, dict):
-        return {k: _finite(v) for k, v in x.items()}
-    if isinstance(x, (list, tuple)):
-        return [_finite(v) for v in x]
-    return x
+__all__ = ["TuneError", "TuneOptions", "aggregate", "best_yaml_text", "dump_json", "run_tune"]
