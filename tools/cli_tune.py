@@ -130,7 +130,11 @@ def cmd_robust(a: argparse.Namespace) -> int:
                      ("tau_rms", "τ rms worst wheel [N·m]"), ("saturation_fraction", "time at ±τ_max"),
                      ("max_state_ratio", "max |state|/bound")):
         q = p[key]
-        print(f"  {lab:28} p5 {q['p5']:.4g}  p50 {q['p50']:.4g}  p95 {q['p95']:.4g}  max {q['p100']:.4g}")
+        if q["n"] == 0:
+            print(f"  {lab:28} —")
+            continue
+        n = "" if q["n"] == s["samples"] else f"  ({q['n']} samples that have it)"
+        print(f"  {lab:28} p5 {q['p5']:.4g}  p50 {q['p50']:.4g}  p95 {q['p95']:.4g}  max {q['p100']:.4g}{n}")
     print(f"results: {a.out}/robust.json" + ("" if a.no_figures else ", robust.png"))
     return 0
 

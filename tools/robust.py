@@ -115,9 +115,15 @@ def figures_of(m: dict[str, Any], cfg: Config) -> dict[str, Any]:
     }
 
 
-def percentiles(values: list[float]) -> dict[str, float]:
-    a = np.asarray(values, float)
-    return {f"p{q}": float(np.percentile(a, q)) for q in PERCENTILES}
+def percentiles(values: list[float | None]) -> dict[str, float | int | None]:
+    """5/50/95/100th percentiles over the samples that have the figure (``n``: how many; a run that stopped before
+    metrics.transient_s has no effort figures)."""
+    a = np.asarray([np.nan if v is None else v for v in values], float)
+    a = a[np.isfinite(a)]
+    out: dict[str, float | int | None] = {f"p{q}": (float(np.percentile(a, q)) if len(a) else None)
+                                          for q in PERCENTILES}
+    out["n"] = len(a)
+    return out
 
 
 def run_robust(cfg: Config, samples: int, seed: int, out: Path, jobs: int | None = None,
@@ -181,19 +187,19 @@ def _finite(x: Any) -> Any:
 
 
 def _figure(s: dict[str, Any], path: Path) -> None:
-    try:
-        import matplotlib
+    from tools.figures import MatplotlibMissingError, _figure_class, _save
 
-        matplotlib.use("Agg")
-        import matplotlib.pyplot as plt
-    except ImportError:  # figures are an extra
+    try:
+        Figure = _figure_class()  # the Figure API on the Agg canvas, as tools/figures.py: no pyplot state
+    except MatplotlibMissingError:  # figures are an extra
         return
     f = [p["figures"] for p in s["per_sample"]]
     ok = np.array([x["within_constraints"] for x in f])
     err = np.array([x["tracking_error"] for x in f])
     tv = np.array([x["tv_rate"] for x in f])
     ratio = np.array([x["max_state_ratio"] for x in f])
-    fig, ax = plt.subplots(1, 3, figsize=(15, 4.5))
+    fig = Figure(figsize=(15, 4.5), dpi=100, layout="constrained")
+    ax = fig.subplots(1, 3)
     ax[0].scatter(err[ok], tv[ok], s=12, label="within all constraints")
     ax[0].scatter(err[~ok], tv[~ok], s=18, marker="x", color="C3", label="stop or breach")
     ax[0].set_xlabel("tracking error, rms of final errors [mm/mrad]")
@@ -209,6 +215,4 @@ def _figure(s: dict[str, Any], path: Path) -> None:
     ax[2].axvline(1.0, color="C3", lw=1)
     fig.suptitle(f"omr robust: {s['samples']} samples of {Path(s['config']).name} ({s['protocol']}), "
                  f"{100 * s['share_within_constraints']:.1f} % within all constraints")
-    fig.tight_layout()
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
+    _save(fig, path)

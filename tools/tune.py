@@ -234,7 +234,8 @@ def run_tune(o: TuneOptions) -> dict[str, Any]:
 
     if not study.get_trials(deepcopy=False):
         study.enqueue_trial(space.values_of(base), user_attrs={"baseline": True})
-    per_worker = o.batch or max(4, min(64, math.ceil(o.trials / (4 * o.jobs))))
+    # rounds: about two (the first one random for TPE, the second guided); larger batches use the evaluator better
+    per_worker = o.batch or max(8, min(128, math.ceil(o.trials / (2 * o.jobs))))
     round_size = per_worker * o.jobs
     worker = f"{socket.gethostname()}:{os.getpid()}"
     progress = _progress(o, n_done())

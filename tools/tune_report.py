@@ -147,19 +147,22 @@ def _markdown(r: dict[str, Any], baseline: Any, best: Any) -> str:
 
 def _figures(out: Path, done: list[Any], pruned: list[Any], front: list[Any], baseline: Any, best: Any,
              study: Any) -> None:
-    try:
-        import matplotlib
+    from tools.figures import MatplotlibMissingError, _figure_class, _save
 
-        matplotlib.use("Agg")
-        import matplotlib.pyplot as plt
-    except ImportError:
+    try:
+        Figure = _figure_class()  # the Figure API on the Agg canvas, as tools/figures.py: no pyplot state
+    except MatplotlibMissingError:
         return
     import optuna
+
+    def subplots(n: int, size: tuple[float, float]) -> tuple[Any, list[Any]]:
+        fig = Figure(figsize=size, dpi=100, layout="constrained")
+        return fig, list(fig.subplots(1, n, squeeze=False)[0])
 
     feas = [t for t in done if _feasible(t)]
     infeas = [t for t in done if not _feasible(t)]
     # optimisation history: each objective against the trial number, with the running best of the feasible
-    fig, ax = plt.subplots(1, 3, figsize=(15, 4))
+    fig, ax = subplots(3, (15, 4))
     for i, n in enumerate(OBJECTIVES):
         a = ax[i]
         a.scatter([t.number for t in feas], [t.values[i] for t in feas], s=10, label="feasible")
@@ -180,11 +183,9 @@ def _figures(out: Path, done: list[Any], pruned: list[Any], front: list[Any], ba
         a.grid(alpha=0.3)
     ax[0].legend()
     fig.suptitle(f"omr tune: optimisation history ({len(done)} complete, {len(pruned)} infeasible configs)")
-    fig.tight_layout()
-    fig.savefig(out / "history.png", dpi=110)
-    plt.close(fig)
+    _save(fig, out / "history.png")
     # Pareto front: tracking error vs tv_rate, colour = margin
-    fig, a = plt.subplots(figsize=(7, 5))
+    fig, (a,) = subplots(1, (7, 5))
     if feas:
         sc = a.scatter([t.values[0] for t in feas], [t.values[1] for t in feas], c=[t.values[2] for t in feas],
                        s=14, cmap="viridis", label="feasible")
@@ -204,9 +205,7 @@ def _figures(out: Path, done: list[Any], pruned: list[Any], front: list[Any], ba
     a.set_yscale("log")
     a.grid(alpha=0.3)
     a.legend(fontsize=8)
-    fig.tight_layout()
-    fig.savefig(out / "pareto.png", dpi=110)
-    plt.close(fig)
+    _save(fig, out / "pareto.png")
     # parameter importances (fANOVA) per objective, over the feasible trials
     imps: list[dict[str, float]] = []
     only = optuna.create_study(directions=list(DIRECTIONS))  # in memory: the feasible trials alone
@@ -217,7 +216,7 @@ def _figures(out: Path, done: list[Any], pruned: list[Any], front: list[Any], ba
                 only, evaluator=optuna.importance.FanovaImportanceEvaluator(seed=0), target=lambda t, i=i: t.values[i]))
         except Exception:  # too few trials, or parameters that never varied
             imps.append({})
-    fig, ax = plt.subplots(1, 3, figsize=(15, 4.5))
+    fig, ax = subplots(3, (15, 4.5))
     for i, n in enumerate(OBJECTIVES):
         d = imps[i]
         names = sorted(d, key=d.get)
@@ -226,6 +225,4 @@ def _figures(out: Path, done: list[Any], pruned: list[Any], front: list[Any], ba
         ax[i].set_xlabel("importance (fANOVA)")
         if not d:
             ax[i].text(0.5, 0.5, "too few trials", ha="center", transform=ax[i].transAxes)
-    fig.tight_layout()
-    fig.savefig(out / "importances.png", dpi=110)
-    plt.close(fig)
+    _save(fig, out / "importances.png")

@@ -134,6 +134,7 @@ def _base_kind(tp: Any) -> tuple[str | None, bool]:
 
 def load_space(path: Path) -> Space:
     """Read and check a search-space YAML file (module doc); ConfigError lists every problem."""
+    path = Path(path)
     data = read_yaml_mapping(path, "search-space file")
     problems: list[str] = []
     unknown = set(data) - {"params", "constraints"}
