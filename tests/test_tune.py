@@ -139,6 +139,25 @@ def test_infeasible_configs_and_runs_are_reported_as_such(short, tmp_path):
     assert not front & {t.number for t in stopped}  # no infeasible trial on the reported front
 
 
+def test_robust_tuning_optimises_a_quantile_over_sampled_plants(short, tmp_path):
+    """--robust 3: every trial runs the same 3 sampled plants; its objectives are their 0.9-quantile."""
+    cfg, space = short
+    out = tmp_path / "tune"
+    assert main(["tune", "--config", str(cfg), "--space", str(space), "--out", str(out), "--jobs", "1", "--trials",
+                 "2", "--robust", "3", "--batch", "2", "--no-progress"]) == 0
+    st = _study(out)
+    assert st.user_attrs["problem"]["robust"] == 3 and st.user_attrs["problem"]["quantile"] == 0.9
+    frictions = []
+    for t in st.trials:
+        figs = t.user_attrs["figures"]
+        assert len(figs) == 3
+        errs = sorted(f["tracking_error"] for f in figs)
+        # linear interpolation at 0.9 between the 2nd and 3rd of three sorted values: e1 + 0.8 (e2 − e1)
+        assert t.values[0] == pytest.approx(errs[1] + 0.8 * (errs[2] - errs[1]), rel=1e-12)
+        frictions.append(tuple(round(f["tracking_error"], 12) for f in figs))
+    assert len(set(frictions[0])) == 3  # three different plants
+
+
 def _pg_bin() -> Path | None:
     found = sorted(glob.glob("/usr/lib/postgresql/*/bin/initdb"))
     if found:

@@ -42,7 +42,7 @@ def main() -> None:
         w1, c1 = time.perf_counter() - w0, time.process_time() - c0
         print(f"one candidate (K = 1): {w1:.2f} s wall, {c1:.2f} s CPU → {60.0 / w1:.0f} evaluations/min")
     with make_pool(a.jobs) as pool:
-        pool.map(int, range(a.jobs))  # start the workers before the clock
+        list(pool.map(int, range(a.jobs)))  # start the workers before the clock
         w0 = time.perf_counter()
         evaluate_many([cfg] * n, duration=dur, batch=a.batch, pool=pool)
         wall = time.perf_counter() - w0

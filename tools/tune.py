@@ -283,8 +283,7 @@ def run_tune(o: TuneOptions) -> dict[str, Any]:
         if progress is not None:
             progress.close()
         if pool is not None:
-            pool.close()
-            pool.join()
+            pool.shutdown()
     from tools.tune_report import write_outputs
 
     rate = 60.0 * evals / eval_wall if eval_wall > 0 else None

@@ -4,6 +4,9 @@ Both follow the paper's derivation order in :meth:`DSCController.step`: step 1 (
 differentiator (eq. 19) → step 2 (z2, s, Ψ) → network (eq. 16–18) → law (eq. 26 / eq. 47) → saturation
 (eq. 7–8) → adaptation (eq. 29) → auxiliary system (eq. 23). They differ only where the paper says they do:
 the quadratic one uses s → z2, Ψ → z1, has no −½ s and no k3 λ terms and is unsaturated.
+
+A departure from the paper, off unless configured (``dsc.adaptation``, CONTROL.md §7): a dead zone on s in the
+adaptive laws of eq. 29 and a projection of ρ̂ (:meth:`DSCController._adapt_dead_zone`), for measured signals.
 """
 
 from __future__ import annotations

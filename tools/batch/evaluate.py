@@ -20,6 +20,7 @@ import math
 import multiprocessing
 import os
 from collections.abc import Sequence
+from concurrent.futures import ProcessPoolExecutor
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -291,15 +292,15 @@ def evaluate_many(cfgs: Sequence[Config], controller: str = "blf-dsc", duration:
     if pool is None and (jobs <= 1 or len(chunks) == 1):
         parts = [_eval_chunk(c) for c in chunks]
     elif pool is not None:
-        parts = pool.map(_eval_chunk, chunks)
+        parts = list(pool.map(_eval_chunk, chunks))
     else:
         with make_pool(jobs) as p:
-            parts = p.map(_eval_chunk, chunks)
+            parts = list(p.map(_eval_chunk, chunks))
     return [r for part in parts for r in part]
 
 
 def make_pool(jobs: int) -> Any:
-    """A process pool for batched evaluation (spawned workers: nothing inherited from the parent's threads)."""
-    ctx = multiprocessing.get_context("spawn")
+    """A process pool for batched evaluation: spawned workers (nothing inherited from the parent's threads); a worker
+    that dies (killed, out of memory) raises BrokenProcessPool instead of hanging the map."""
     os.environ.setdefault("OMP_NUM_THREADS", "1")  # one BLAS thread per worker: the workers are the parallelism
-    return ctx.Pool(jobs)
+    return ProcessPoolExecutor(max_workers=jobs, mp_context=multiprocessing.get_context("spawn"))
