@@ -41,7 +41,7 @@ import socket
 import sys
 import time
 import warnings
-from dataclasses import dataclass, field, replace
+from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Any
 
@@ -81,7 +81,6 @@ class TuneOptions:
     controller: str = "blf-dsc"
     progress: bool | None = None
     command: str = ""
-    extra: dict[str, Any] = field(default_factory=dict)
 
 
 def _optuna() -> Any:

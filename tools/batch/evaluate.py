@@ -29,7 +29,7 @@ import numpy as np
 from firmware_py.config import Config
 from tools.batch.controller import BatchDSC, shared
 from tools.batch.estimator import BatchEstimator
-from tools.batch.plant import BatchDrives, BatchPlant
+from tools.batch.plant import _CA, _SA, BatchDrives, BatchPlant
 
 #: controllers the batched path implements (PD has no adaptation to tune)
 BATCH_CONTROLLERS = {"blf-dsc": True, "quadratic-dsc": False}
@@ -59,10 +59,8 @@ def _wheel_speeds(plant: BatchPlant) -> np.ndarray:
     s = plant.s
     th, vx, vy, w = s[2], s[3], s[4], s[5]
     st, ct = np.sin(th), np.cos(th)
-    ca, sa = np.cos(np.array([0.0, 2.0 * math.pi / 3.0, 4.0 * math.pi / 3.0])), \
-        np.sin(np.array([0.0, 2.0 * math.pi / 3.0, 4.0 * math.pi / 3.0]))
-    sw = st[None, :] * ca[:, None] + ct[None, :] * sa[:, None]
-    cw = ct[None, :] * ca[:, None] - st[None, :] * sa[:, None]
+    sw = st[None, :] * _CA[:, None] + ct[None, :] * _SA[:, None]
+    cw = ct[None, :] * _CA[:, None] - st[None, :] * _SA[:, None]
     sw[0], cw[0] = st, ct
     return (plant.ir * ((-sw * vx + cw * vy) + plant.L * w)).T
 
@@ -161,7 +159,6 @@ def evaluate(cfgs: Sequence[Config], controller: str = "blf-dsc", duration: floa
             trip_limit = ((a1_ >= lim1) | (b_ >= lim2)).any(axis=1)
             trip_nonfin = ~(np.isfinite(ex1).all(axis=1) & np.isfinite(ex2).all(axis=1)) | bad_tau
             trip = (ctrl.breach | trip_nonfin | trip_limit) & running
-            was = running
             if trip.any():
                 idx = np.flatnonzero(trip)
                 for j in idx:
@@ -226,7 +223,6 @@ def evaluate(cfgs: Sequence[Config], controller: str = "blf-dsc", duration: floa
     v1any, v2any, taumax, vmax, e2, e2_tail = A["v1any"], A["v2any"], A["taumax"], A["vmax"], A["e2"], A["e2_tail"]
     sat, ew_tau2, ew_tv, ew_lim, ew_rows = A["sat"], A["ew_tau2"], A["ew_tv"], A["ew_lim"], A["ew_rows"]
     ev2, evmax, ep2, rho_final = A["ev2"], A["evmax"], A["ep2"], A["rho_final"]
-    _ = was
 
     out = []
     for j in range(K):
