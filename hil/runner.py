@@ -32,13 +32,14 @@ import yaml
 from drivers.bus import open_bus
 from drivers.canlog import open_can_log
 from drivers.motor_group import MotorGroup
-from drivers.protocol import frame_bits, get_protocol
+from drivers.protocol import REJECT_REASONS, frame_bits, get_protocol
 from firmware_py.config import Config, feasibility_problems, to_dict
 from firmware_py.controllers import SIGNALS, make_controller
 from firmware_py.controllers.base import N_SIGNALS
 from firmware_py.estimator import StateEstimator, WheelStateEstimator
 from firmware_py.loop import TELEMETRY_COLUMNS, ControlLoop, LoopResult
 from firmware_py.metrics import TRACE_COLUMNS, effort_metrics, run_metrics, write_metrics, write_trace
+from firmware_py.results import CanLog, atomic_open, clear_outputs
 from firmware_py.safety import SafetySupervisor, install_signal_handlers
 from firmware_py.timing import realtime_setup, realtime_teardown
 from hil.errors import HILSetupError
@@ -135,7 +136,8 @@ def run_hil(cfg: Config, o: HILOptions) -> tuple[dict[str, Any], int]:
         robot_bus = stack.enter_context(open_bus(cfg.bus.interface, channel, cfg.bus.bitrate, **bus_kw))
         log_bus = stack.enter_context(open_bus(cfg.bus.interface, channel, cfg.bus.bitrate, **bus_kw))
         log_path = out / f"can.{o.log_format}"
-        writer = open_can_log(log_path)
+        # streamed as can.partial.*, renamed into place when closed (firmware_py.results)
+        writer = CanLog(log_path, open_can_log)
         notifier = can.Notifier(log_bus, [writer], timeout=0.05)
         stack.callback(_stop_logging, notifier, writer)
 
@@ -155,7 +157,8 @@ def run_hil(cfg: Config, o: HILOptions) -> tuple[dict[str, Any], int]:
                 faults.attach(plant)
         else:
             cfg_path = out / "config.yaml"
-            cfg_path.write_text(yaml.safe_dump(to_dict(cfg), sort_keys=False))
+            with atomic_open(cfg_path) as fh:
+                fh.write(yaml.safe_dump(to_dict(cfg), sort_keys=False))
             cmd = _plant_command(cfg_path, cfg, o, plant_log, duration, port)
             proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=open(out / "plant.stderr", "wb"))
             stack.callback(_end_process, proc)
@@ -231,6 +234,10 @@ def run_hil(cfg: Config, o: HILOptions) -> tuple[dict[str, Any], int]:
         metrics, table = _outputs(cfg, o, ctrl.name, res, true_hist, group, wall, safety)
         if faults is not None:
             metrics["faults"] = faults.summary()
+        metrics["can"]["log_error"] = writer.error  # None: the CAN log is complete
+        ours = ([log_path] if writer.error is None else []) + (
+            [cfg_path, plant_log, out / "plant.stderr"] if proc is not None else [])
+        clear_outputs(out, keep=ours)  # an earlier run's files never sit beside this run's
         write_metrics(out / "metrics.json", metrics)
         write_trace(out / "trace.csv", TRACE_COLUMNS + EXTRA_COLUMNS + EST_COLUMNS, table)
     if o.figures:
@@ -238,8 +245,8 @@ def run_hil(cfg: Config, o: HILOptions) -> tuple[dict[str, Any], int]:
 
         figures.plot_dir(out, cfg)
         effort_figures.from_telemetry(out, o.controller, res.telemetry, cfg, metrics)
-    # 0: the run completed; 1: a safety stop (or SIGINT/SIGTERM) ended it early
-    return metrics, (0 if safety.stop_reason == "completed" else 1)
+    # 0: the run completed; 1: a safety stop (or SIGINT/SIGTERM) ended it early, or the CAN log is incomplete
+    return metrics, (0 if safety.stop_reason == "completed" and writer.error is None else 1)
 
 
 EST_COLUMNS = ("est_x", "est_y", "est_theta", "est_vx", "est_vy", "est_omega")
@@ -292,12 +299,14 @@ def _start_hub(port: int) -> tuple[subprocess.Popen[bytes], int]:
     return proc, int(line.rsplit(":", 1)[1])
 
 
-def _stop_logging(notifier: can.Notifier, writer: can.Listener) -> None:
-    """Stop the CAN log once (idempotent: called on the normal path and again on every exit path)."""
+def _stop_logging(notifier: can.Notifier, writer: CanLog) -> None:
+    """Stop the CAN log once (idempotent: called on the normal path and again on every exit path): the
+    writer is flushed and closed, and the log renamed into place (a failed log keeps its reason)."""
     if getattr(writer, "_omr_stopped", False):
         return
-    notifier.stop()  # also stops (flushes, closes) the writer
     writer._omr_stopped = True  # type: ignore[attr-defined]
+    notifier.stop()  # also stops (flushes, closes) the writer
+    writer.close()
 
 
 def _end_process(proc: subprocess.Popen[bytes]) -> None:
@@ -356,6 +365,7 @@ def _outputs(cfg: Config, o: HILOptions, name: str, res: LoopResult, hist: np.nd
     bits = frame_bits(8)
     m["can"] = {
         "tx": group.tx, "rx": group.rx, "dropped": group.dropped, "rejected": group.rejected,
+        "rejected_by_reason": {REJECT_REASONS[k]: n for k, n in enumerate(group.reject_counts) if k and n},
         "bus_load": (group.tx + group.rx) * bits / (cfg.bus.bitrate * dur),
         "protocol": cfg.motors.protocol, "interface": cfg.bus.interface,
         "kernel_filters": group.kernel_filters,
