@@ -71,7 +71,7 @@ def test_space_file_mistakes_are_named(tmp_path):
     assert "params.reference.kind: a" in text and "cannot be searched" in text
     # the shipped space is valid and every key is searchable
     sp = load_space(ROOT / "config" / "tuning.yaml")
-    assert {p.key for p in sp.params} >= {"dsc.k2", "dsc.adaptation.dead_zone", "estimator.accel_psd"}
+    assert {p.key for p in sp.params} >= {"dsc.k2", "dsc.adaptation.n_sigma", "estimator.accel_psd"}
     assert main(["tune", "--config", str(PAPER), "--space", str(bad), "--trials", "1", "--out",
                  str(tmp_path / "o")]) == 2
 
