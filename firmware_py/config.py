@@ -15,10 +15,27 @@ from pathlib import Path
 from typing import Any
 
 from firmware_py.model import RobotParams
+from firmware_py.reference import (  # the reference owns its parameters (re-exported here)
+    CircleConfig,
+    LemniscateConfig,
+    ReferenceConfig,
+    SinusoidConfig,
+    make_reference,
+)
 from firmware_py.safety import SafetyConfig, safety_problems
 from firmware_py.schema import ConfigError, Vec3, param, parse_section, read_yaml_mapping, section
 
-__all__ = ["Config", "ConfigError", "feasibility_problems", "load_config", "parse_config"]
+__all__ = [
+    "CircleConfig",
+    "Config",
+    "ConfigError",
+    "LemniscateConfig",
+    "ReferenceConfig",
+    "SinusoidConfig",
+    "feasibility_problems",
+    "load_config",
+    "parse_config",
+]
 
 
 @dataclass(frozen=True)
@@ -70,57 +87,6 @@ class InitialConfig:
 
     x1: Vec3 = param((0.3, 0.45, -0.4), "initial pose q(0) = [x, y, θ]", "m, m, rad")
     x2: Vec3 = param((0.15, 0.15, 0.10), "initial velocity q̇(0) = [vx, vy, ω]", "m/s, m/s, rad/s")
-
-
-@dataclass(frozen=True)
-class SinusoidConfig:
-    """x1d,i(t) = offset_i + amplitude_i sin(frequency_i t + phase_i)."""
-
-    amplitude: Vec3 = param((1.0, 1.5, 0.5), "amplitude per axis", "m, m, rad", ge=0)
-    frequency: Vec3 = param((0.2, 0.1, 0.1), "angular frequency per axis", "rad/s", ge=0)
-    phase: Vec3 = param((0.0, 0.0, 0.0), "phase per axis", "rad")
-    offset: Vec3 = param((0.0, 0.0, 0.0), "offset per axis", "m, m, rad")
-
-
-@dataclass(frozen=True)
-class CircleConfig:
-    """x = cx + R cos(ω t + φ), y = cy + R sin(ω t + φ); θ = θ_a sin(ω_θ t)."""
-
-    radius: float = param(0.8, "circle radius R", "m", gt=0)
-    omega: float = param(0.15, "angular rate ω along the circle", "rad/s")
-    phase: float = param(0.0, "start phase φ", "rad")
-    center: tuple[float, ...] = param((0.0, 0.0), "circle centre [cx, cy]", "m")
-    heading_amplitude: float = param(0.3, "heading oscillation amplitude θ_a", "rad", ge=0)
-    heading_frequency: float = param(0.1, "heading oscillation frequency ω_θ", "rad/s", ge=0)
-
-    def __post_init__(self) -> None:
-        if len(self.center) != 2:
-            raise ValueError(f"reference.circle.center: expected a list of 2 numbers, got {len(self.center)}")
-
-
-@dataclass(frozen=True)
-class LemniscateConfig:
-    """Lemniscate of Gerono: x = cx + a sin(ω t), y = cy + (a/2) sin(2 ω t); θ = θ_a sin(ω_θ t)."""
-
-    size: float = param(1.0, "half-width a of the figure eight", "m", gt=0)
-    omega: float = param(0.1, "angular rate ω", "rad/s")
-    center: tuple[float, ...] = param((0.0, 0.0), "centre [cx, cy]", "m")
-    heading_amplitude: float = param(0.3, "heading oscillation amplitude θ_a", "rad", ge=0)
-    heading_frequency: float = param(0.1, "heading oscillation frequency ω_θ", "rad/s", ge=0)
-
-    def __post_init__(self) -> None:
-        if len(self.center) != 2:
-            raise ValueError(f"reference.lemniscate.center: expected a list of 2 numbers, got {len(self.center)}")
-
-
-@dataclass(frozen=True)
-class ReferenceConfig:
-    """Desired trajectory x1d(t); `kind` names which of the sub-sections is used."""
-
-    kind: str = param("sinusoid", "trajectory type", choices=("sinusoid", "circle", "lemniscate"))
-    sinusoid: SinusoidConfig = section(SinusoidConfig)
-    circle: CircleConfig = section(CircleConfig)
-    lemniscate: LemniscateConfig = section(LemniscateConfig)
 
 
 @dataclass(frozen=True)
@@ -324,7 +290,6 @@ class Config:
 def _feasibility(cfg: Config) -> list[str]:
     """Cross-field conditions of CONTROL.md §2–3; each problem names the keys involved."""
     from firmware_py.blocks.differentiator import gain_condition_ok, min_lambda1
-    from firmware_py.reference import make_reference
 
     problems: list[str] = []
     ref = make_reference(cfg.reference)
@@ -385,8 +350,6 @@ def _feasibility(cfg: Config) -> list[str]:
 
 def warnings_for(cfg: Config) -> list[str]:
     """Conditions that are allowed but worth telling the user (e.g. kb2 above the conservative bound)."""
-    from firmware_py.reference import make_reference
-
     _A0, A1 = make_reference(cfg.reference).bounds()
     out = []
     c, d = cfg.constraints, cfg.dsc

@@ -2,18 +2,74 @@
 
 Each reference evaluates on plain floats (:meth:`Reference.evaluate`, the hot path) and knows its bounds
 A0 ≥ |x1d|, A1 ≥ |ẋ1d| for the feasibility checks of CONTROL.md §2.
+
+The ``reference:`` section of the configuration is declared here, beside the trajectories it configures
+(:class:`ReferenceConfig`; :mod:`firmware_py.config` imports it), and ``reference.kind`` takes its choices from
+the registry :data:`REFERENCES`: this module imports only the schema, so the config can import it.
 """
 
 from __future__ import annotations
 
 import math
 from abc import ABC, abstractmethod
+from dataclasses import dataclass
 
 import numpy as np
 
-from firmware_py.config import CircleConfig, LemniscateConfig, ReferenceConfig, SinusoidConfig
+from firmware_py.schema import Vec3, param, section
 
 Triple = tuple[float, float, float]
+
+
+# ---------------------------------------------------------------------------------------------------
+# Parameters (the config's reference: section)
+# ---------------------------------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class SinusoidConfig:
+    """x1d,i(t) = offset_i + amplitude_i sin(frequency_i t + phase_i)."""
+
+    amplitude: Vec3 = param((1.0, 1.5, 0.5), "amplitude per axis", "m, m, rad", ge=0)
+    frequency: Vec3 = param((0.2, 0.1, 0.1), "angular frequency per axis", "rad/s", ge=0)
+    phase: Vec3 = param((0.0, 0.0, 0.0), "phase per axis", "rad")
+    offset: Vec3 = param((0.0, 0.0, 0.0), "offset per axis", "m, m, rad")
+
+
+@dataclass(frozen=True)
+class CircleConfig:
+    """x = cx + R cos(ω t + φ), y = cy + R sin(ω t + φ); θ = θ_a sin(ω_θ t)."""
+
+    radius: float = param(0.8, "circle radius R", "m", gt=0)
+    omega: float = param(0.15, "angular rate ω along the circle", "rad/s")
+    phase: float = param(0.0, "start phase φ", "rad")
+    center: tuple[float, ...] = param((0.0, 0.0), "circle centre [cx, cy]", "m")
+    heading_amplitude: float = param(0.3, "heading oscillation amplitude θ_a", "rad", ge=0)
+    heading_frequency: float = param(0.1, "heading oscillation frequency ω_θ", "rad/s", ge=0)
+
+    def __post_init__(self) -> None:
+        if len(self.center) != 2:
+            raise ValueError(f"reference.circle.center: expected a list of 2 numbers, got {len(self.center)}")
+
+
+@dataclass(frozen=True)
+class LemniscateConfig:
+    """Lemniscate of Gerono: x = cx + a sin(ω t), y = cy + (a/2) sin(2 ω t); θ = θ_a sin(ω_θ t)."""
+
+    size: float = param(1.0, "half-width a of the figure eight", "m", gt=0)
+    omega: float = param(0.1, "angular rate ω", "rad/s")
+    center: tuple[float, ...] = param((0.0, 0.0), "centre [cx, cy]", "m")
+    heading_amplitude: float = param(0.3, "heading oscillation amplitude θ_a", "rad", ge=0)
+    heading_frequency: float = param(0.1, "heading oscillation frequency ω_θ", "rad/s", ge=0)
+
+    def __post_init__(self) -> None:
+        if len(self.center) != 2:
+            raise ValueError(f"reference.lemniscate.center: expected a list of 2 numbers, got {len(self.center)}")
+
+
+# ---------------------------------------------------------------------------------------------------
+# Trajectories
+# ---------------------------------------------------------------------------------------------------
 
 
 class Reference(ABC):
@@ -112,6 +168,16 @@ class Lemniscate(Reference, _Heading):
 
 #: name → class; adding a trajectory is one class and one line.
 REFERENCES: dict[str, type[Reference]] = {"sinusoid": Sinusoid, "circle": Circle, "lemniscate": Lemniscate}
+
+
+@dataclass(frozen=True)
+class ReferenceConfig:
+    """Desired trajectory x1d(t); `kind` names which of the sub-sections is used."""
+
+    kind: str = param("sinusoid", "trajectory type", choices=tuple(REFERENCES))
+    sinusoid: SinusoidConfig = section(SinusoidConfig)
+    circle: CircleConfig = section(CircleConfig)
+    lemniscate: LemniscateConfig = section(LemniscateConfig)
 
 
 def make_reference(c: ReferenceConfig) -> Reference:

@@ -11,12 +11,11 @@ from pathlib import Path
 from drivers.bus import BusOpenError
 from firmware_py.schema import ConfigError
 from hil.errors import HILSetupError
+from tools.errors import UsageError
 
 CONTROLLER_NAMES = ("blf-dsc", "quadratic-dsc", "pd")
 
-
-class UsageError(Exception):
-    """A bad argument or input file (exit 2)."""
+__all__ = ["UsageError", "main", "summary_table"]
 
 
 def _parser() -> argparse.ArgumentParser:

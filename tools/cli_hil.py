@@ -47,7 +47,7 @@ def add_parsers(sub: Any) -> None:
 
 
 def _duration(v: float | None) -> None:
-    from tools.cli import UsageError
+    from tools.errors import UsageError
 
     if v is not None and not v > 0:
         raise UsageError(f"--duration: must be > 0 s, got {v:g}")

@@ -8,7 +8,7 @@ reads ``trace.csv`` back. The bounds (k_c1, k_c2, k_b1, k_b2, torque limits) are
 matplotlib is imported lazily (only when a figure is drawn) and only through the object-oriented
 :class:`matplotlib.figure.Figure` API with the Agg canvas — no pyplot, no global backend state, nothing left
 open. The robot-side install has no matplotlib: drawing then raises :class:`MatplotlibMissingError` (a
-:class:`tools.cli.UsageError`, exit 2).
+:class:`tools.errors.UsageError`, exit 2).
 """
 
 from __future__ import annotations
@@ -22,7 +22,7 @@ from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
-from tools.cli import UsageError
+from tools.errors import UsageError
 
 if TYPE_CHECKING:
     from matplotlib.axes import Axes
