@@ -126,12 +126,15 @@ class DJIProtocol(MotorProtocol):
     Parameters
     ----------
     full_scale_raw, full_scale_current_A : int, float
-        The command scale: ±full_scale_raw ↔ ±full_scale_current_A (C620: 16384 ↔ 20 A).
-    current_limit_A : float or None
-        Clamp commands to ±this [A] (default: the full scale).
-    speed_aided_unwrap : bool
-        Use the reported speed and bus timestamps to count whole turns lost in a feedback gap (default);
-        off, the shortest-way rule alone (exact while the rotor turns < ½ rev between frames).
+        The command scale: ±full_scale_raw ↔ ±full_scale_current_A (C620: 16384 ↔ 20 A). A command beyond the
+        full scale is sent as the full scale (what the field can carry); the torque limit itself is the safety
+        supervisor's (see :class:`~drivers.protocol.MotorProtocol`).
+    realtime_stamps : bool
+        See :class:`~drivers.protocol.MotorProtocol`: the default of ``speed_aided_unwrap``.
+    speed_aided_unwrap : bool or None
+        Use the reported speed and bus timestamps to count whole turns lost in a feedback gap (default: when
+        ``realtime_stamps``); off, the shortest-way rule alone (exact while the rotor turns < ½ rev between
+        frames).
     """
 
     name = "dji"
@@ -140,25 +143,20 @@ class DJIProtocol(MotorProtocol):
         self,
         full_scale_raw: int = C620_FULL_SCALE_RAW,
         full_scale_current_A: float = C620_FULL_SCALE_A,
-        current_limit_A: float | None = None,
-        speed_aided_unwrap: bool = True,
+        realtime_stamps: bool = True,
+        speed_aided_unwrap: bool | None = None,
     ) -> None:
-        super().__init__()
+        super().__init__(realtime_stamps)
         #: recover whole rotor turns hidden by a feedback gap from the reported speed and the frames' bus
         #: timestamps; only valid where those timestamps are the drive's clock (not in a lockstep simulation)
-        self.speed_aided_unwrap = bool(speed_aided_unwrap)
+        self.speed_aided_unwrap = self.realtime_stamps if speed_aided_unwrap is None else bool(speed_aided_unwrap)
         if not (isinstance(full_scale_raw, int) and 0 < full_scale_raw <= 32767):
             raise ProtocolConfigError(f"dji: full_scale_raw must be an int in 1..32767, got {full_scale_raw!r}")
         if not (math.isfinite(full_scale_current_A) and full_scale_current_A > 0.0):
             raise ProtocolConfigError(f"dji: full_scale_current_A must be > 0, got {full_scale_current_A!r}")
-        limit = full_scale_current_A if current_limit_A is None else current_limit_A
-        if not (math.isfinite(limit) and 0.0 < limit <= full_scale_current_A):
-            raise ProtocolConfigError(
-                f"dji: current_limit_A must be in (0, {full_scale_current_A}] A, got {current_limit_A!r}"
-            )
         self._full_scale_raw = full_scale_raw
         self._A_per_raw = full_scale_current_A / full_scale_raw
-        self._raw_limit = min(full_scale_raw, round(limit / self._A_per_raw))
+        self._raw_limit = full_scale_raw  # the command field's range, not a torque limit
         self._tx: list[can.Message] = []
         self._slots: list[tuple[bytearray, int, float]] = []  # (frame data, byte offset, raw per N·m)
         self._index: dict[int, int] = {}

@@ -240,19 +240,21 @@ def message(node_id: int, cmd: int, data: bytes | bytearray = b"") -> can.Messag
 class ODriveProtocol(MotorProtocol):
     """Three ODrive axes in torque control over CANSimple.
 
+    The codec keeps a torque command encodable as a float32 (non-finite → 0, magnitude ≤ FLOAT32_MAX); the
+    torque limit itself is the safety supervisor's (see :class:`~drivers.protocol.MotorProtocol`), and the
+    ODrive applies its own ``motor.config.torque_lim`` / ``current_lim`` as well.
+
     Parameters
     ----------
-    torque_limit_Nm : float
-        Commands are clamped to ±this [N·m at the motor]; the ODrive applies its own limits as well.
+    realtime_stamps : bool
+        See :class:`~drivers.protocol.MotorProtocol` (not used: CANSimple decoding needs no timestamps).
     """
 
     name = "odrive"
 
-    def __init__(self, torque_limit_Nm: float = math.inf) -> None:
-        super().__init__()
-        if not torque_limit_Nm > 0.0:
-            raise ProtocolConfigError(f"odrive: torque_limit_Nm must be > 0, got {torque_limit_Nm!r}")
-        self._limit = min(float(torque_limit_Nm), FLOAT32_MAX)
+    def __init__(self, realtime_stamps: bool = True) -> None:
+        super().__init__(realtime_stamps)
+        self._limit = FLOAT32_MAX  # the float32 field's range, not a torque limit
         self._tx: list[can.Message] = []
         self._tx_data: list[bytearray] = []
         self._encoder_index: dict[int, int] = {}

@@ -17,6 +17,7 @@ from typing import ClassVar
 
 import can
 
+from drivers.registry import PROTOCOLS as _REGISTRY
 from drivers.wheel import WheelConfig, WheelFeedback
 
 # --------------------------------------------------------------------------------------------------
@@ -95,13 +96,26 @@ class MotorProtocol(ABC):
     Lifecycle: construct (protocol options), :meth:`configure` once with the wheels (allocates the
     messages and lookup tables), then per cycle :meth:`torque_messages` and :meth:`decode`, which allocate
     nothing of their own and never raise on bus input.
+
+    Limits are not the codec's business: the torque a robot may apply is enforced once, by the safety
+    supervisor (:meth:`firmware_py.safety.SafetySupervisor.clamp`). A codec only keeps a command encodable
+    (a non-finite value becomes zero, a value is kept inside what the frame's field can carry).
+
+    Parameters
+    ----------
+    realtime_stamps : bool
+        Every protocol takes this option: True when the frames' bus timestamps are the times the drives sent
+        them (a real bus, a realtime HIL), False when they are not (a lockstep simulation across processes,
+        whose frames carry wall time while the drives' clock is simulated). A protocol may use the timestamps
+        only when it is True.
     """
 
     #: Registry name, as in :data:`PROTOCOLS` and the config's ``protocol:`` key.
     name: ClassVar[str] = ""
 
-    def __init__(self) -> None:
+    def __init__(self, realtime_stamps: bool = True) -> None:
         self._wheels: tuple[WheelConfig, ...] = ()
+        self.realtime_stamps = bool(realtime_stamps)
 
     # ---- configuration ---------------------------------------------------------------------------
 
@@ -199,11 +213,8 @@ class MotorProtocol(ABC):
 # Registry
 # --------------------------------------------------------------------------------------------------
 
-#: Protocol name -> (module, class), as python-can's ``BACKENDS``.
-PROTOCOLS: dict[str, tuple[str, str]] = {
-    "odrive": ("drivers.odrive", "ODriveProtocol"),
-    "dji": ("drivers.dji", "DJIProtocol"),
-}
+#: Protocol name -> (module, class), as python-can's ``BACKENDS`` (declared in :mod:`drivers.registry`).
+PROTOCOLS = _REGISTRY
 
 
 def protocol_class(name: str) -> type[MotorProtocol]:

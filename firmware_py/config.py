@@ -14,6 +14,7 @@ from dataclasses import dataclass, field, fields, is_dataclass
 from pathlib import Path
 from typing import Any
 
+from drivers.registry import PROTOCOLS
 from firmware_py.model import RobotParams
 from firmware_py.reference import (  # the reference owns its parameters (re-exported here)
     CircleConfig,
@@ -24,6 +25,7 @@ from firmware_py.reference import (  # the reference owns its parameters (re-exp
 )
 from firmware_py.safety import SafetyConfig, safety_problems
 from firmware_py.schema import ConfigError, Vec3, param, parse_section, read_yaml_mapping, section
+from firmware_py.timing import CLOCKS
 
 __all__ = [
     "CircleConfig",
@@ -203,7 +205,7 @@ class DJIDrivesConfig:
 class MotorsConfig:
     """The wheel drives on the CAN bus; ``protocol`` names which sub-section is used."""
 
-    protocol: str = param("odrive", "motor-driver protocol", choices=("odrive", "dji"))
+    protocol: str = param("odrive", "motor-driver protocol", choices=tuple(PROTOCOLS))
     odrive: ODriveDrivesConfig = section(ODriveDrivesConfig)
     dji: DJIDrivesConfig = section(DJIDrivesConfig)
 
@@ -229,7 +231,7 @@ class LoopConfig:
     """The fixed-rate control loop (period: sim.Ts)."""
 
     clock: str = param("lockstep", "lockstep: wait for the plant each cycle; realtime: wall-clock deadlines",
-                       choices=("lockstep", "realtime"))
+                       choices=CLOCKS)
     lockstep_timeout_s: float = param(0.5, "lockstep across processes: longest wait for a cycle's feedback", "s",
                                       gt=0)
     spin_s: float = param(0.0002, "realtime: busy-wait before each deadline", "s", ge=0, le=0.01)

@@ -1,4 +1,4 @@
-"""The fixed-rate control loop: feedback → estimator → controller → safety clamp → torque frames.
+"""The fixed-rate control loop: feedback → estimator → controller → safety supervisor → torque frames.
 
 One cycle (SYSTEM.md data flow), period ``sim.Ts``:
 
@@ -6,7 +6,8 @@ One cycle (SYSTEM.md data flow), period ``sim.Ts``:
    feedback of this cycle (in-process, the plant has already run; across processes, wait for it);
 2. collect the wheels' feedback (MotorGroup), note which wheels are fresh;
 3. estimate q, q̇ (Kalman filter per wheel + odometry);
-4. controller step → τ; the safety supervisor checks and clamps τ (a second line of defence);
+4. controller step → τ; the safety supervisor checks the cycle and clamps τ into the torque limits (the one
+   place the limit is enforced; eq. 7–8's sat inside eq. 26 is the law's model of the actuator);
 5. send τ; push one telemetry row (preallocated ring).
 
 Everything is allocated in the constructor. After the loop: metrics, the trace and the CAN log are
@@ -31,7 +32,7 @@ from firmware_py.controllers.base import N_SIGNALS
 from firmware_py.estimator import StateEstimator
 from firmware_py.safety import SafetySupervisor
 from firmware_py.telemetry import TelemetryRing
-from firmware_py.timing import DeadlineClock, LoopStats
+from firmware_py.timing import CLOCKS, DeadlineClock, LoopStats
 
 #: telemetry columns: loop time, estimated state, torques sent, controller signals, true state (if known)
 SIGNAL_COLUMNS = tuple(f"sig{i}" for i in range(N_SIGNALS))
@@ -89,7 +90,7 @@ class ControlLoop:
         after_send: Callable[[], None] | None = None,
         true_state: Callable[[], Any] | None = None,
     ) -> None:
-        assert clock in ("lockstep", "realtime")
+        assert clock in CLOCKS
         self.cfg = cfg
         self.Ts = cfg.sim.Ts
         self.ctrl = controller

@@ -6,7 +6,9 @@ the robot never relies on that promise alone. It
 * checks, once per control cycle, the conditions under which the loop can no longer control safely: stale
   feedback, a driver error, a controller breach (BLF barrier |z| ≥ kb, or a non-finite value), a state
   constraint |x1| < kc1, |x2| < kc2 about to be crossed, a stop requested by a signal (:meth:`check`);
-* clamps every torque sent into [−tau_min, tau_max], whatever the controller computed (:meth:`clamp`);
+* clamps every torque sent into [−tau_min, tau_max], whatever the controller computed (:meth:`clamp`): the
+  one place the torque limit is enforced (the codecs only keep a command encodable; the saturation inside
+  eq. 26 is the law's model of the actuator, needed by its auxiliary system eq. 23);
 * runs the safe stop: zero torque to every axis, repeated for ``stop_cycles`` cycles (:meth:`stopping_cycle`);
 * reports the outcome for metrics.json (:meth:`summary`).
 
@@ -19,7 +21,8 @@ States::
 nothing and raise nothing. What tripped is recorded as numbers; the text (:attr:`stop_detail`) is built
 only when asked for, outside the loop.
 
-This module imports only :mod:`firmware_py.schema`, so the root config can hold a ``safety:`` section.
+This module imports only :mod:`firmware_py.schema` and the leaf :mod:`firmware_py.breach`, so the root config can
+hold a ``safety:`` section.
 """
 
 from __future__ import annotations
@@ -30,6 +33,7 @@ from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from typing import Any
 
+from firmware_py import breach
 from firmware_py.schema import param
 
 __all__ = [
@@ -113,7 +117,7 @@ STOP_REASONS: dict[str, str] = {
     "barrier": "the controller reached a barrier |z| ≥ kb",
     "non_finite": "a non-finite value in the measured state, the controller or the torque",
     "state_limit": "|x1| or |x2| is about to cross its constraint (margin · kc)",
-    "signal": "SIGINT/SIGTERM (or request_stop) asked for an orderly stop",
+    "signal": "SIGINT/SIGTERM/SIGHUP (or request_stop) asked for an orderly stop",
     "startup": "a start-up check failed (missing node, wrong axis state, infeasible config)",
     "not_started": "check() was called before a successful startup_check()",
     "completed": "the run reached its end (finish())",
@@ -121,6 +125,10 @@ STOP_REASONS: dict[str, str] = {
 
 #: stops that are not a failure of the run
 ORDERLY_REASONS = ("signal", "completed")
+
+#: a controller's breach code → stop reason (every code is one of STOP_REASONS)
+_BREACH_REASON = breach.STOP_REASON
+assert set(_BREACH_REASON.values()) <= set(STOP_REASONS)
 
 # trip codes (ints on the hot path; the text is made by stop_detail)
 _T_NONE, _T_STALE, _T_DRIVER, _T_BREACH, _T_NONFINITE_X1, _T_NONFINITE_X2 = 0, 1, 2, 3, 4, 5
@@ -277,7 +285,7 @@ class SafetySupervisor:
         t: float,
         feedback_age_s: Sequence[float],
         driver_error: Sequence[int],
-        controller_breach: bool,
+        controller_breach: int,
         breach_reason: str,
         x1: Sequence[float],
         x2: Sequence[float],
@@ -292,8 +300,9 @@ class SafetySupervisor:
             Time since each wheel's last motion feedback [s]; NaN (never received) counts as stale.
         driver_error : sequence of int, one per wheel
             Error word of each drive's last heartbeat (0 = none).
-        controller_breach, breach_reason : bool, str
-            The controller's ``breach`` flag and ``breach_reason`` (barrier reached, or non-finite value).
+        controller_breach, breach_reason : int, str
+            The controller's ``breach`` code (:mod:`firmware_py.breach`; 0 = none) and ``breach_reason`` (its
+            words, for :attr:`stop_detail` only: the stop reason comes from the code).
         x1, x2 : sequences of 3 floats
             Measured (estimated) pose and velocity used by the controller this cycle.
 
@@ -321,7 +330,7 @@ class SafetySupervisor:
                     return self._begin_stop(_T_DRIVER, "driver_error", t, t)
         if controller_breach:
             self._trip_text = breach_reason
-            return self._begin_stop(_T_BREACH, "barrier" if breach_reason.startswith("barrier") else "non_finite", t, t)
+            return self._begin_stop(_T_BREACH, _BREACH_REASON.get(controller_breach, "non_finite"), t, t)
         isfinite = math.isfinite
         for i in range(3):
             if not isfinite(x1[i]):

@@ -34,6 +34,10 @@ from dataclasses import dataclass
 
 import numpy as np
 
+#: how the fixed-rate loop is clocked (the registry the config's ``loop.clock`` and the CLI's ``--clock`` read):
+#: ``lockstep`` waits for the plant each cycle (simulated time), ``realtime`` runs on absolute wall-clock deadlines
+CLOCKS: tuple[str, ...] = ("lockstep", "realtime")
+
 # --------------------------------------------------------------------------------------------------
 # Loop statistics
 # --------------------------------------------------------------------------------------------------

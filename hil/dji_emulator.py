@@ -19,6 +19,7 @@ import can
 
 from drivers import dji
 from drivers.wheel import WheelConfig
+from firmware_py.config import Config
 from hil.emulator import CyclicSchedule, FrameHook, MotorDriverEmulator, Plant
 
 _TAU = 2.0 * math.pi
@@ -99,6 +100,12 @@ class DJIEmulator(MotorDriverEmulator):
             can.Message(arbitration_id=dji.feedback_id(w.node_id), is_extended_id=False, data=bytearray(8))
             for w in self.wheels
         ]
+
+    @classmethod
+    def config_options(cls, cfg: Config, lockstep: bool) -> dict[str, object]:
+        h = cfg.hil
+        return {"feedback_rate_hz": 0.0 if lockstep else h.encoder_rate_hz,
+                "command_timeout_s": h.watchdog_timeout_s or 0.1, "seed": h.seed}
 
     @property
     def currents_A(self) -> list[float]:

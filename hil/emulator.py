@@ -20,6 +20,7 @@ from typing import ClassVar, Protocol
 import can
 
 from drivers.wheel import WheelConfig
+from firmware_py.config import Config
 
 
 class Plant(Protocol):
@@ -82,6 +83,9 @@ class MotorDriverEmulator(ABC):
 
     #: Protocol name, as in :data:`EMULATORS`.
     name: ClassVar[str] = ""
+    #: the drives send a status frame at a fixed rate that the bus's periodic tasks can carry
+    #: (``periodic_heartbeat=True`` constructor option)
+    periodic_status: ClassVar[bool] = False
 
     def __init__(
         self,
@@ -145,6 +149,14 @@ class MotorDriverEmulator(ABC):
             n += 1
         self.tick(now)
         return n
+
+    @classmethod
+    def config_options(cls, cfg: Config, lockstep: bool) -> dict[str, object]:
+        """Constructor options from the configuration's ``hil:`` (and ``estimator:``) sections.
+
+        ``lockstep``: one feedback per cycle from :meth:`feedback_now`, no cyclic motion feedback.
+        """
+        return {}
 
     @abstractmethod
     def is_torque_command(self, msg: can.Message) -> bool:

@@ -29,6 +29,7 @@ import can
 
 from drivers import odrive as od
 from drivers.wheel import WheelConfig
+from firmware_py.config import Config
 from hil.emulator import CyclicSchedule, FrameHook, MotorDriverEmulator, Plant
 
 _IDLE = int(od.AxisState.IDLE)
@@ -69,6 +70,7 @@ class ODriveEmulator(MotorDriverEmulator):
     """
 
     name = "odrive"
+    periodic_status = True
 
     def __init__(
         self,
@@ -130,6 +132,15 @@ class ODriveEmulator(MotorDriverEmulator):
         self._hb_rate = heartbeat_rate_hz
         self._hb_tasks: list[can.ModifiableCyclicTaskABC] = []
         self._hb_sent = [(-1, -1)] * 3
+
+    @classmethod
+    def config_options(cls, cfg: Config, lockstep: bool) -> dict[str, object]:
+        h = cfg.hil
+        return {
+            "encoder_rate_hz": 0.0 if lockstep else h.encoder_rate_hz, "heartbeat_rate_hz": h.heartbeat_rate_hz,
+            "watchdog_timeout_s": h.watchdog_timeout_s or None, "cpr": cfg.estimator.encoder_cpr,
+            "pos_noise_counts": h.pos_noise_counts, "vel_noise_rev_s": h.vel_noise, "seed": h.seed,
+        }
 
     # ---- public extras ---------------------------------------------------------------------------
 

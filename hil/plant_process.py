@@ -10,6 +10,7 @@ import os
 import signal
 import tempfile
 import threading
+from dataclasses import replace
 from pathlib import Path
 from typing import Any
 
@@ -18,6 +19,7 @@ import numpy as np
 from drivers.bus import open_bus
 from drivers.protocol import get_protocol
 from firmware_py.config import Config
+from firmware_py.drives import wheel_configs
 from hil.plant_sim import PlantSimulator
 
 
@@ -49,7 +51,7 @@ def run_plant(cfg: Config, bus_kind: str, channel: str, protocol: str, clock: st
             timer.start()
             try:
                 if clock == "lockstep":
-                    plant.lockstep_serve(expected_frames=_torque_frames(protocol), stop=stop)
+                    plant.lockstep_serve(expected_frames=_torque_frames(cfg, protocol), stop=stop)
                 else:
                     plant.run_realtime(stop, duration)
             finally:
@@ -65,11 +67,8 @@ def run_plant(cfg: Config, bus_kind: str, channel: str, protocol: str, clock: st
     return 0
 
 
-def _torque_frames(protocol: str) -> int:
-    """Torque command frames per control cycle (3 ODrive Set_Input_Torque, 1 DJI 0x200)."""
+def _torque_frames(cfg: Config, protocol: str) -> int:
+    """Torque command frames per control cycle of the configured drives (3 ODrive Set_Input_Torque, 1 DJI 0x200)."""
     p = get_protocol(protocol)
-    from drivers.wheel import WheelConfig
-
-    p.configure([WheelConfig(node_id=i + (0 if protocol == "odrive" else 1), torque_constant=0.0156)
-                 for i in range(3)])
-    return len(p.torque_messages([0.0, 0.0, 0.0]))
+    p.configure(wheel_configs(replace(cfg, motors=replace(cfg.motors, protocol=protocol))))
+    return len(p.cycle_frames()[0])

@@ -12,38 +12,15 @@ from __future__ import annotations
 
 import threading
 import time
-from typing import Any
 
 import can
 import numpy as np
 
-from drivers.wheel import WheelConfig
 from firmware_py.config import Config
+from firmware_py.drives import wheel_configs
 from firmware_py.timing import DeadlineClock
-from hil.emulator import FrameHook, MotorDriverEmulator, get_emulator
+from hil.emulator import FrameHook, MotorDriverEmulator, emulator_class
 from hil.plant import RigidBodyPlant
-
-
-def wheel_configs(cfg: Config) -> list[WheelConfig]:
-    """The three drives from the ``motors:`` section (shared by the robot side and the emulator)."""
-    d = cfg.motors.drives()
-    return [
-        WheelConfig(node_id=nid, gear_ratio=d.gear_ratio[i], direction=d.direction[i],
-                    torque_constant=d.torque_constant[i])
-        for i, nid in enumerate(d.node_ids)
-    ]
-
-
-def emulator_options(cfg: Config, protocol: str) -> dict[str, Any]:
-    h = cfg.hil
-    if protocol == "odrive":
-        return {
-            "encoder_rate_hz": h.encoder_rate_hz, "heartbeat_rate_hz": h.heartbeat_rate_hz,
-            "watchdog_timeout_s": h.watchdog_timeout_s or None, "cpr": cfg.estimator.encoder_cpr,
-            "pos_noise_counts": h.pos_noise_counts, "vel_noise_rev_s": h.vel_noise, "seed": h.seed,
-        }
-    return {"feedback_rate_hz": h.encoder_rate_hz, "command_timeout_s": h.watchdog_timeout_s or 0.1,
-            "seed": h.seed}
 
 
 class PlantSimulator:
@@ -72,15 +49,11 @@ class PlantSimulator:
         self.body = RigidBodyPlant(cfg.plant, wheels=True)
         self.body.reset(cfg.initial.x1, cfg.initial.x2)
         self.tau = [0.0, 0.0, 0.0]
-        options = emulator_options(cfg, protocol)
-        for key in ("encoder_rate_hz", "feedback_rate_hz"):
-            if lockstep and key in options:
-                options[key] = 0.0  # lockstep: one feedback per cycle from feedback_now, none cyclic
-        if periodic_heartbeat and "heartbeat_rate_hz" in options:
+        cls = emulator_class(protocol)
+        options = cls.config_options(cfg, lockstep)  # lockstep: one feedback per cycle, none cyclic
+        if periodic_heartbeat and cls.periodic_status:
             options["periodic_heartbeat"] = True  # the bus's periodic tasks (kernel BCM on socketcan)
-        self.emulator: MotorDriverEmulator = get_emulator(
-            protocol, bus, self, wheel_configs(cfg), frame_hook=frame_hook, **options
-        )
+        self.emulator: MotorDriverEmulator = cls(bus, self, wheel_configs(cfg), frame_hook=frame_hook, **options)
         self.t = 0.0
         self.steps = 0
         self.lockstep = lockstep

@@ -30,17 +30,18 @@ import yaml
 
 from drivers.bus import open_bus
 from drivers.motor_group import MotorGroup
-from drivers.protocol import frame_bits, get_protocol
+from drivers.protocol import frame_bits
 from firmware_py.config import Config, feasibility_problems, to_dict
 from firmware_py.controllers import SIGNALS, make_controller
 from firmware_py.controllers.base import N_SIGNALS
+from firmware_py.drives import make_motor_group
 from firmware_py.estimator import StateEstimator, WheelStateEstimator
 from firmware_py.loop import TELEMETRY_COLUMNS, ControlLoop, LoopResult
 from firmware_py.metrics import TRACE_COLUMNS, run_metrics, write_metrics, write_trace
 from firmware_py.safety import SafetySupervisor, install_signal_handlers
 from firmware_py.timing import realtime_setup, realtime_teardown
 from hil.errors import HILSetupError
-from hil.plant_sim import PlantSimulator, wheel_configs
+from hil.plant_sim import PlantSimulator
 from hil.sim import EXTRA_COLUMNS, true_drift
 
 _C = {c: i for i, c in enumerate(TELEMETRY_COLUMNS)}
@@ -159,8 +160,7 @@ def run_hil(cfg: Config, o: HILOptions) -> tuple[dict[str, Any], int]:
             stack.callback(_end_process, proc)
 
         # in lockstep across processes the bus timestamps are wall time, not the plant's: no timing heuristics
-        proto_opts = {"speed_aided_unwrap": cfg.loop.clock == "realtime"} if protocol_name == "dji" else {}
-        group = MotorGroup(robot_bus, get_protocol(protocol_name, **proto_opts), wheel_configs(cfg))
+        group = make_motor_group(cfg, robot_bus, realtime_stamps=cfg.loop.clock == "realtime")
         # start-up: drivers to closed loop; every configured node must answer
         if plant is not None:
             group.startup()

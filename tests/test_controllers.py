@@ -7,6 +7,7 @@ import tracemalloc
 import numpy as np
 import pytest
 
+from firmware_py import breach
 from firmware_py.config import load_config
 from firmware_py.controllers import CONTROLLERS, make_controller
 from firmware_py.model import input_matrix_inv
@@ -88,7 +89,7 @@ def test_blf_barrier_breach_goes_to_safe_state(cfg):
     c = make_controller("blf-dsc", cfg)
     x1 = np.array([0.6, 0.0, 0.0])  # |z1_x| = 0.6 ≥ kb1 = 0.5
     tau = c.step(0.0, x1, np.array([0.2, 0.15, 0.05]))
-    assert c.breach and "barrier" in c.breach_reason
+    assert c.breach == breach.BARRIER and "barrier" in c.breach_reason
     np.testing.assert_array_equal(tau, 0.0)
     # latched: a good state afterwards still gives zero torque until reset
     tau = c.step(0.001, np.array(cfg.initial.x1), np.array(cfg.initial.x2))

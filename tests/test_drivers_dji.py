@@ -85,9 +85,12 @@ def test_torque_messages_slots_scale_and_clamp() -> None:
     assert again is msgs and dji.decode_command(again[0].data) == (0, 0, 0, 0)
 
 
-def test_current_limit_option() -> None:
-    p = _protocol(current_limit_A=10.0)
-    assert dji.decode_command(p.torque_messages([1.0, -1.0, 0.1])[0].data) == (8192, -8192, 4096, 0)
+def test_no_current_limit_in_the_codec() -> None:
+    # the torque limit is the supervisor's (issue 8): the codec only keeps the field's range, ±16384 = ±20 A
+    p = _protocol()
+    assert dji.decode_command(p.torque_messages([1.0, -1.0, 0.1])[0].data) == (16384, -16384, 4096, 0)  # 50 A
+    with pytest.raises(TypeError):
+        get_protocol("dji", current_limit_A=10.0)
 
 
 def test_ids_5_to_8_use_0x1ff() -> None:
@@ -187,8 +190,8 @@ def test_config_errors() -> None:
         _protocol(ids=(0, 1, 2))
     with pytest.raises(ProtocolConfigError, match="torque_constant"):
         get_protocol("dji").configure([WheelConfig(1), WheelConfig(2), WheelConfig(3)])
-    with pytest.raises(ProtocolConfigError, match="current_limit_A"):
-        get_protocol("dji", current_limit_A=30.0)
+    with pytest.raises(ProtocolConfigError, match="full_scale_current_A"):
+        get_protocol("dji", full_scale_current_A=0.0)
 
 
 def test_m3508_wheel_values() -> None:

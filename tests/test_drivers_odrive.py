@@ -260,15 +260,24 @@ def test_startup_and_stop_frames() -> None:
 
 
 def test_torque_messages_reuse_objects_and_sanitise() -> None:
-    p = get_protocol("odrive", torque_limit_Nm=2.0)
+    p = get_protocol("odrive")
     p.configure(_wheels())
     first = p.torque_messages([0.5, -0.25, 1.0])
     frames = list(first)
     second = p.torque_messages([math.nan, math.inf, -7.0])
     assert second is first and all(a is b for a, b in zip(frames, second, strict=True))
     data = [struct.unpack("<f", bytes(m.data[:4]))[0] for m in second]
-    assert data == [0.0, 0.0, -2.0]  # NaN and Inf → 0, −7 clamped to −2 (torque_limit_Nm)
+    # NaN and Inf → 0; −7 passes unchanged: the torque limit is the supervisor's, not the codec's (issue 8)
+    assert data == [0.0, 0.0, -7.0]
     assert [m.arbitration_id for m in second] == [0x00E, 0x02E, 0x04E]
+    # a finite value beyond float32 is kept encodable (struct would raise OverflowError on it)
+    big = p.torque_messages([1e39, -1e39, 0.0])
+    assert [od.decode_input_torque(m.data) for m in big] == [od.FLOAT32_MAX, -od.FLOAT32_MAX, 0.0]
+
+
+def test_no_torque_limit_option_in_the_codec() -> None:
+    with pytest.raises(TypeError):
+        get_protocol("odrive", torque_limit_Nm=2.0)  # removed: one owner of the limit (the supervisor)
 
 
 def test_decode_rejects_with_reasons() -> None:

@@ -103,9 +103,10 @@ torque = st.floats(allow_nan=True, allow_infinity=True, width=64)
 
 
 @settings(max_examples=300, deadline=None)
-@given(tau=st.lists(torque, min_size=3, max_size=3), limit=st.floats(1e-3, 1e3))
-def test_odrive_torque_frames_are_finite_and_within_the_limit(tau: list[float], limit: float) -> None:
-    p = get_protocol("odrive", torque_limit_Nm=limit)
+@given(tau=st.lists(torque, min_size=3, max_size=3))
+def test_odrive_torque_frames_are_finite_and_encodable(tau: list[float]) -> None:
+    # the codec keeps every command a finite float32 (the torque limit is the supervisor's: issue 8)
+    p = get_protocol("odrive")
     p.configure(ODRIVE_WHEELS)
     msgs = p.torque_messages(tau)
     assert len(msgs) == 3
@@ -113,8 +114,8 @@ def test_odrive_torque_frames_are_finite_and_within_the_limit(tau: list[float], 
         assert m.dlc == 8 and len(m.data) == 8
         sent = od.decode_input_torque(m.data)
         assert math.isfinite(sent)
-        # float32 rounding of the limit: |sent| ≤ limit · (1 + 2⁻²³)
-        assert abs(sent) <= limit * (1 + 2**-23)
+        if math.isfinite(v):
+            assert sent == pytest.approx(max(-od.FLOAT32_MAX, min(od.FLOAT32_MAX, v)), rel=2**-23)
         if math.isnan(v):
             assert sent == 0.0  # NaN never reaches a drive
         elif math.isinf(v):

@@ -19,6 +19,7 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
+from firmware_py import breach
 from firmware_py.safety import (
     FAULT,
     RUNNING,
@@ -61,7 +62,7 @@ def run(sup: SafetySupervisor, steps: int, *, last_fb=None, errors=None, breach=
             err[i] = errors(t, i) if errors else 0
         X1[:] = x1(t) if x1 else 0.0
         X2[:] = x2(t) if x2 else 0.0
-        b, why = breach(t) if breach else (False, "")
+        b, why = breach(t) if breach else (0, "")
         if not sup.check(t, age, err, b, why, X1, X2):
             return k
     return None
@@ -117,15 +118,18 @@ def test_driver_error_ignored_when_heartbeat_check_is_off() -> None:
 
 
 @pytest.mark.parametrize(
-    ("reason", "code"),
+    ("breach_code", "reason", "code"),
     [
-        ("barrier reached on axis 0: |z1| = 0.5, |z2| = 0.01", "barrier"),
-        ("non-finite torque demand", "non_finite"),
+        (breach.BARRIER, "barrier reached on axis 0: |z1| = 0.5, |z2| = 0.01", "barrier"),
+        (breach.NON_FINITE_DEMAND, "non-finite torque demand", "non_finite"),
+        (breach.NON_FINITE_STATE, "non-finite state", "non_finite"),
+        # the stop reason comes from the code, never from the words (issue 8: "a code, not a string prefix")
+        (breach.NON_FINITE_DEMAND, "barrier-like words", "non_finite"),
     ],
 )
-def test_controller_breach_maps_to_barrier_or_non_finite(reason: str, code: str) -> None:
+def test_controller_breach_maps_to_barrier_or_non_finite(breach_code: int, reason: str, code: str) -> None:
     sup = make()
-    k = run(sup, 100, breach=lambda t: (t >= 0.05 - 1e-12, reason))
+    k = run(sup, 100, breach=lambda t: (breach_code if t >= 0.05 - 1e-12 else breach.NONE, reason))
     assert k == 50
     assert sup.stop_reason == code
     assert sup.stop_time_s == pytest.approx(0.05)
@@ -196,7 +200,7 @@ def test_request_stop_is_orderly() -> None:
 def test_first_trigger_wins_and_is_latched() -> None:
     sup = make()
     age = np.array([0.0, 1.0, 0.0])
-    assert not sup.check(0.1, age, [0, 0x40, 0], True, "barrier reached", ZERO3, ZERO3)
+    assert not sup.check(0.1, age, [0, 0x40, 0], breach.BARRIER, "barrier reached", ZERO3, ZERO3)
     assert sup.stop_reason == "stale_feedback"
     t0 = sup.stop_time_s
     assert not sup.check(0.2, ZERO3, [0, 0, 0], False, "", ZERO3, ZERO3)  # later cycles change nothing

@@ -41,7 +41,7 @@ def test_plant_process_heartbeats_come_from_the_kernel_broadcast_manager(tmp_pat
     from drivers.motor_group import MotorGroup
     from drivers.odrive import AxisState
     from drivers.protocol import get_protocol
-    from hil.plant_sim import wheel_configs
+    from firmware_py.drives import wheel_configs
 
     cfg = load_config()
     cfg_file = tmp_path / "paper.yaml"

@@ -9,11 +9,13 @@ from collections.abc import Sequence
 from pathlib import Path
 
 from drivers.bus import BusOpenError
+from firmware_py.controllers import CONTROLLERS
 from firmware_py.schema import ConfigError
 from hil.errors import HILSetupError
 from tools.errors import UsageError
 
-CONTROLLER_NAMES = ("blf-dsc", "quadratic-dsc", "pd")
+#: the controllers, in the registry's order (the paper's: eq. 26, eq. 47, PD)
+CONTROLLER_NAMES = tuple(CONTROLLERS)
 
 __all__ = ["UsageError", "main", "summary_table"]
 

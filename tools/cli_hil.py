@@ -7,16 +7,22 @@ import json
 from pathlib import Path
 from typing import Any
 
-BUSES = ("virtual", "socketcand", "socketcan")
-PROTOCOLS = ("odrive", "dji")
-CLOCKS = ("lockstep", "realtime")
+from drivers.registry import PROTOCOLS as _PROTOCOLS
+from firmware_py.controllers import CONTROLLERS
+from firmware_py.timing import CLOCKS
+from hil.buses import HIL_BUSES
+
+#: choices, from the registries (never typed again here)
+BUSES = tuple(HIL_BUSES)
+PROTOCOLS = tuple(_PROTOCOLS)
+CONTROLLER_NAMES = tuple(CONTROLLERS)
 
 
 def add_parsers(sub: Any) -> None:
     """Register the CAN-side subcommands on the ``omr`` parser."""
     h = sub.add_parser("hil", help="the controller loop against the plant simulator over CAN")
     h.add_argument("--config", type=Path, default=None, help="YAML config (default: embedded paper scenario)")
-    h.add_argument("--controller", choices=("blf-dsc", "quadratic-dsc", "pd"), default="blf-dsc")
+    h.add_argument("--controller", choices=CONTROLLER_NAMES, default="blf-dsc")
     h.add_argument("--bus", choices=BUSES, default="virtual")
     h.add_argument("--channel", default=None, help="bus channel (default: config bus.channel; virtual: a fresh one)")
     h.add_argument("--protocol", choices=PROTOCOLS, default=None, help="default: config motors.protocol")
@@ -41,7 +47,7 @@ def add_parsers(sub: Any) -> None:
 
     r = sub.add_parser("run", help="the real robot (socketcan), with the safety supervisor")
     r.add_argument("--config", type=Path, required=True)
-    r.add_argument("--controller", choices=("blf-dsc", "quadratic-dsc", "pd"), default="blf-dsc")
+    r.add_argument("--controller", choices=CONTROLLER_NAMES, default="blf-dsc")
     r.add_argument("--duration", type=float, default=None)
     r.add_argument("--out", type=Path, default=Path("out/run"))
 

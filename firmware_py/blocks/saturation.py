@@ -1,4 +1,12 @@
-"""Input saturation, eq. 7–8: τ_i = sat(v_i) = clip(v_i, −τ_min,i, τ_max,i), Δτ = τ − v."""
+"""Input saturation, eq. 7–8: τ_i = sat(v_i) = clip(v_i, −τ_min,i, τ_max,i), Δτ = τ − v.
+
+This is the paper's *model of the actuator*, part of the control law: the BLF controller computes the τ the
+drives will apply, because Δτ = τ − v drives its auxiliary system (eq. 23), and the comparison controllers
+(eq. 47, PD) have no such model. It is not what keeps the robot inside its limits: that is enforced once, by
+the safety supervisor (:meth:`firmware_py.safety.SafetySupervisor.clamp`) on every torque sent, whatever the
+controller; both read the same ``constraints.tau_min``/``tau_max``, so for eq. 26 the clamp never has to act
+(``safety.clamped`` in metrics.json counts the times it did). The codecs enforce nothing.
+"""
 
 from __future__ import annotations
 

@@ -12,6 +12,7 @@ from typing import ClassVar
 
 import numpy as np
 
+from firmware_py import breach
 from firmware_py.config import Config
 from firmware_py.model import ReducedModel
 from firmware_py.reference import Reference, make_reference
@@ -56,8 +57,9 @@ class Controller(ABC):
             ro.flags.writeable = False
             self._views[name] = ro
         self.tau = self.signals[SIGNALS["tau"][0] : SIGNALS["tau"][0] + 3]  # writable, ours
-        #: set when a barrier |z| ≥ kb is reached or a value is not finite; the output is then zero torque
-        self.breach = False
+        #: a :mod:`firmware_py.breach` code (0 = none) once a barrier |z| ≥ kb is reached or a value is not
+        #: finite; the output is then zero torque, latched. ``breach_reason`` says it in words.
+        self.breach = breach.NONE
         self.breach_reason = ""
 
     # read-only internals for logging --------------------------------------------------------------
@@ -78,16 +80,17 @@ class Controller(ABC):
     def reset(self) -> None:
         """Return to the initial state (activate); allocates nothing."""
         self.signals.fill(0.0)
-        self.breach = False
+        self.breach = breach.NONE
         self.breach_reason = ""
 
     @abstractmethod
     def step(self, t: float, x1: np.ndarray, x2: np.ndarray) -> np.ndarray:
         """One control period: measured x1 = q, x2 = q̇ (float arrays of 3) → wheel torques ``self.tau``."""
 
-    def _safe(self, reason: str) -> np.ndarray:
-        """Safe state: zero torque, latched (CONTROL.md §3, 'go to the safe state')."""
-        self.breach = True
+    def _safe(self, code: int, reason: str) -> np.ndarray:
+        """Safe state: zero torque, latched (CONTROL.md §3, 'go to the safe state'); ``code`` from
+        :mod:`firmware_py.breach`, ``reason`` in words (built once, on the breaching step)."""
+        self.breach = code
         self.breach_reason = reason
         self.tau.fill(0.0)
         return self.tau

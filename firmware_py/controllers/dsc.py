@@ -13,6 +13,7 @@ from typing import ClassVar
 
 import numpy as np
 
+from firmware_py import breach
 from firmware_py.blocks.antiwindup import AuxiliarySystem
 from firmware_py.blocks.differentiator import LevantDifferentiator
 from firmware_py.blocks.rbf import RBFNetwork, diagonal_centres
@@ -88,7 +89,8 @@ class DSCController(Controller):
                 d2 = kb2sq[i] - e2 * e2
                 if not (d1 > 0.0 and d2 > 0.0):  # |z| ≥ kb (or NaN): constraint breach
                     self._log(xd, vd)
-                    return self._safe(f"barrier reached on axis {i}: |z1| = {abs(e1):.4g}, |z2| = {abs(e2):.4g}")
+                    return self._safe(breach.BARRIER,
+                                      f"barrier reached on axis {i}: |z1| = {abs(e1):.4g}, |z2| = {abs(e2):.4g}")
                 s[i] = e2 / d2  # s_i = z2 / (kb2² − z2²)
                 psi[i] = d2 * e1 / d1  # Ψ_i = (kb2² − z2²) z1 / (kb1² − z1²)
             else:
@@ -116,11 +118,11 @@ class DSCController(Controller):
         theta = q[2]
         if not theta - theta == 0.0:  # θ NaN/±Inf (eq. 47 has no barrier to catch it): G⁻¹(θ) is undefined
             self._log(xd, vd)
-            return self._safe("non-finite state")
+            return self._safe(breach.NON_FINITE_STATE, "non-finite state")
         v0, v1, v2 = self.model.g_inv_apply(theta, u[0], u[1], u[2])  # v = G⁻¹(θ) u
         if not (v0 - v0 == 0.0 and v1 - v1 == 0.0 and v2 - v2 == 0.0):  # NaN or ±Inf
             self._log(xd, vd)
-            return self._safe("non-finite torque demand")
+            return self._safe(breach.NON_FINITE_DEMAND, "non-finite torque demand")
         sig, tau = self.signals, self.tau
         if self.saturating:
             clip = self.sat.clip

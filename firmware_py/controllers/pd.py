@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 
+from firmware_py import breach
 from firmware_py.config import Config
 from firmware_py.controllers.base import SIGNALS, Controller
 
@@ -27,7 +28,7 @@ class PD(Controller):
         q = x1.tolist()
         qd = x2.tolist()
         if not q[2] - q[2] == 0.0:  # θ NaN/±Inf: G⁻¹(θ) is undefined
-            return self._safe("non-finite state")
+            return self._safe(breach.NON_FINITE_STATE, "non-finite state")
         Kp, Kd, sig = self.Kp, self.Kd, self.signals
         u0 = Kp[0] * (xd[0] - q[0]) + Kd[0] * (vd[0] - qd[0])
         u1 = Kp[1] * (xd[1] - q[1]) + Kd[1] * (vd[1] - qd[1])
@@ -41,7 +42,7 @@ class PD(Controller):
         o = _O["v"]
         sig[o], sig[o + 1], sig[o + 2] = v0, v1, v2
         if not (v0 - v0 == 0.0 and v1 - v1 == 0.0 and v2 - v2 == 0.0):
-            return self._safe("non-finite torque demand")
+            return self._safe(breach.NON_FINITE_DEMAND, "non-finite torque demand")
         tau = self.tau
         tau[0], tau[1], tau[2] = v0, v1, v2
         return tau
