@@ -175,6 +175,8 @@ class DriverErrorConfig:
     wheel: int = param(0, "wheel index (0..2)", "", ge=0, le=2)
     at_s: float | None = param(None, "time the error appears (none: off)", "s", ge=0)
     code: int = param(0x40, "error word reported (ODrive axis_error; 0x40 = MOTOR_FAILED)", "", ge=1, le=0xFFFFFFFF)
+    persistent: bool = param(False, "the fault's cause stays (hardware): Clear_Errors clears the word, the drive "
+                             "sets it again at once, so the axis cannot be brought up")
 
 
 @dataclass(frozen=True)
@@ -773,7 +775,10 @@ class FaultInjector:
         for wheel, code in self.driver_errors_due(now):
             inject = getattr(em, "inject_error", None)
             if callable(inject):
-                inject(wheel, code)
+                if self.cfg.driver_error.persistent:
+                    inject(wheel, code, persistent=True)
+                else:
+                    inject(wheel, code)
             else:
                 em.axis_error[wheel] |= code
         changes = self.plant_changes_due(now)

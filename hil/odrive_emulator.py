@@ -4,12 +4,19 @@ Emulated, per axis:
 
 * the axis state machine: IDLE (1) at power-on; Set_Axis_State CLOSED_LOOP_CONTROL (8) enters closed loop
   unless an axis error is latched (as the firmware, which drops straight back to IDLE); IDLE leaves it;
-  states that are not in the DBC's table set ``INVALID_STATE`` and go IDLE; calibration and other states
-  are not emulated (the request is ignored);
-* Clear_Errors clears the axis error (the state is unchanged); Set_Controller_Mode sets control/input mode;
+  states that are not in the DBC's table set ``INVALID_STATE`` and go IDLE; every new state request first
+  clears ``INVALID_STATE`` (``Axis::run_state_machine_loop``: "auto-clear any invalid state error");
+  calibration and other states are not emulated (the request is ignored);
+* Clear_Errors clears the axis error (the state is unchanged); Set_Controller_Mode sets control/input mode.
+  (The firmware's Clear_Errors clears every axis of the board, ``odrv.clear_errors()``; which wheels share a
+  board is not known here, so each axis is its own board.) A *persistent* fault (:meth:`inject_error` with
+  ``persistent=True``: its cause is still there, e.g. an encoder unplugged) is set again at the next tick
+  after a Clear_Errors, as the firmware's per-cycle checks do;
 * torque: the last Set_Input_Torque, applied only in CLOSED_LOOP_CONTROL with control mode TORQUE_CONTROL
-  (other control modes are not emulated: zero torque), clamped to ``torque_limit_Nm``; input mode is recorded,
-  every input mode acts as PASSTHROUGH; a non-finite torque sets ``MOTOR_FAILED`` and the axis goes IDLE;
+  (other control modes are not emulated: zero torque), clamped to ``torque_limit_Nm`` (the drive's own limit);
+  input mode is recorded, every input mode acts as PASSTHROUGH; a non-finite torque sets ``MOTOR_FAILED`` and
+  the axis goes IDLE. The input torque is kept across states, as ``Controller::input_torque_`` is: an axis
+  that enters closed loop applies the last torque it was sent (the bring-up sends zero before it asks);
 * cyclic Get_Encoder_Estimates and Heartbeat (rates settable, 0 = off), and the RTR request for encoder
   estimates; position quantised to ``cpr`` counts per motor revolution, optional Gaussian noise;
 * the CAN watchdog (``axis.config.watchdog_timeout``): if not fed for ``watchdog_timeout_s`` the axis error
@@ -117,6 +124,8 @@ class ODriveEmulator(MotorDriverEmulator):
         #: per axis, public for tests and fault models
         self.axis_state = [_IDLE] * 3
         self.axis_error = [0] * 3
+        #: faults whose cause stays: set again on every tick (see :meth:`inject_error`)
+        self.persistent_error = [0] * 3
         self.control_mode = [int(control_mode)] * 3
         self.input_mode = [int(od.InputMode.PASSTHROUGH)] * 3
         self.input_torque = [0.0] * 3
@@ -150,12 +159,18 @@ class ODriveEmulator(MotorDriverEmulator):
         node, cmd = od.split_id(msg.arbitration_id)
         return cmd == od.SET_INPUT_TORQUE and node in self._node_index
 
-    def inject_error(self, i: int, code: int) -> None:
+    def inject_error(self, i: int, code: int, persistent: bool = False) -> None:
         """Latch axis error ``code`` on wheel ``i``'s axis (fault injection): as the firmware, a closed-loop
-        axis with an error disarms and goes IDLE; the error is reported in the heartbeat until Clear_Errors."""
+        axis with an error disarms and goes IDLE; the error is reported in the heartbeat until Clear_Errors.
+
+        ``persistent``: the fault's cause stays (hardware): Clear_Errors clears the word, the next tick sets
+        it again, so the axis never re-enters closed loop.
+        """
         if not code:
             return
         self.axis_error[i] |= int(code)
+        if persistent:
+            self.persistent_error[i] |= int(code)
         self.axis_state[i] = _IDLE
         self._apply(i)
 
@@ -202,12 +217,12 @@ class ODriveEmulator(MotorDriverEmulator):
         return True
 
     def _request_state(self, i: int, requested: int, now: float) -> None:
+        self.axis_error[i] &= ~_INVALID_STATE  # the firmware's auto-clear when it takes a request
         if requested == _IDLE:
             self.axis_state[i] = _IDLE
         elif requested == _CLOSED_LOOP:
             if self.axis_error[i] == 0:
-                if self.axis_state[i] != _CLOSED_LOOP:
-                    self.input_torque[i] = 0.0
+                # the input torque is kept (Controller::input_torque_ is not reset on arming)
                 self.axis_state[i] = _CLOSED_LOOP
                 self._last_feed[i] = now
         elif requested not in _KNOWN_STATES:
@@ -226,6 +241,10 @@ class ODriveEmulator(MotorDriverEmulator):
     # ---- cyclic ----------------------------------------------------------------------------------
 
     def _tick(self, now: float) -> None:
+        for i in range(3):
+            code = self.persistent_error[i]
+            if code and (self.axis_error[i] & code) != code:
+                self.inject_error(i, code)
         timeout = self.watchdog_timeout_s
         if timeout > 0.0:
             for i in range(3):

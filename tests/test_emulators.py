@@ -99,14 +99,17 @@ def test_odrive_errors_latch_until_cleared(pair: tuple[can.BusABC, can.BusABC]) 
     emu = ODriveEmulator(bus, FakePlant(), ODRIVE_WHEELS, encoder_rate_hz=0, heartbeat_rate_hz=0)
     emu.handle(_cmd(2, od.SET_AXIS_STATE, od.encode_set_axis_state(5)), 0.0)  # 5 is not an axis state
     assert emu.axis_error[2] == od.AxisError.INVALID_STATE == 0x1
+    # the next request clears INVALID_STATE first (firmware 0.5.6 Axis::run_state_machine_loop: "auto-clear")
+    emu.handle(_cmd(2, od.SET_AXIS_STATE, od.encode_set_axis_state(8)), 0.0)
+    assert emu.axis_error[2] == 0 and emu.axis_state[2] == od.AxisState.CLOSED_LOOP_CONTROL
+    emu.handle(_cmd(2, od.SET_INPUT_TORQUE, od.encode_input_torque(math.nan)), 0.0)
+    assert emu.axis_error[2] == od.AxisError.MOTOR_FAILED and emu.axis_state[2] == od.AxisState.IDLE
     emu.handle(_cmd(2, od.SET_AXIS_STATE, od.encode_set_axis_state(8)), 0.0)
     assert emu.axis_state[2] == od.AxisState.IDLE  # an axis with a latched error does not enter closed loop
     emu.handle(_cmd(2, od.CLEAR_ERRORS), 0.0)
     assert emu.axis_error[2] == 0 and emu.axis_state[2] == od.AxisState.IDLE  # clearing keeps the state
     emu.handle(_cmd(2, od.SET_AXIS_STATE, od.encode_set_axis_state(8)), 0.0)
     assert emu.axis_state[2] == od.AxisState.CLOSED_LOOP_CONTROL
-    emu.handle(_cmd(2, od.SET_INPUT_TORQUE, od.encode_input_torque(math.nan)), 0.0)
-    assert emu.axis_error[2] == od.AxisError.MOTOR_FAILED and emu.axis_state[2] == od.AxisState.IDLE
 
 
 def test_odrive_ignores_other_nodes_and_unmodelled_commands(pair: tuple[can.BusABC, can.BusABC]) -> None:
@@ -390,3 +393,63 @@ def test_odrive_periodic_heartbeats_are_bus_tasks_that_follow_the_axis_state(
     emu_bus.stop_all_periodic_tasks()
     with pytest.raises(ValueError):
         ODriveEmulator(emu_bus, FakePlant(), ODRIVE_WHEELS, periodic_heartbeat=True, frame_hook=lambda m, t: [(t, m)])
+
+
+# --------------------------------------------------------------------------------------------------
+# ODrive firmware fidelity (fw-v0.5.6: Axis::watchdog_check, CANSimple::do_command, Controller::reset)
+# --------------------------------------------------------------------------------------------------
+
+
+def test_odrive_idle_axis_with_watchdog_latches_0x800_and_clear_errors_clears_it(
+    pair: tuple[can.BusABC, can.BusABC],
+) -> None:
+    """An idle ODrive with its watchdog enabled latches WATCHDOG_TIMER_EXPIRED (ODrive::control_loop_cb calls
+    watchdog_check for every axis, whatever its state); Clear_Errors clears it and, like every CANSimple frame
+    to the axis, feeds the watchdog first (do_command: axis.watchdog_feed()), so it does not latch again."""
+    bus, probe = pair
+    emu = ODriveEmulator(bus, FakePlant(), ODRIVE_WHEELS, encoder_rate_hz=0, heartbeat_rate_hz=10.0,
+                         watchdog_timeout_s=0.5)
+    emu.tick(0.0)  # power-on: the watchdog starts full
+    _drain(probe)
+    emu.tick(0.6)  # 0.6 s without a frame > 0.5 s
+    hb = {m.arbitration_id >> 5: od.decode_heartbeat(m.data)[:2] for m in _drain(probe)}
+    assert hb == {0: (0x800, 1), 1: (0x800, 1), 2: (0x800, 1)}  # IDLE with WATCHDOG_TIMER_EXPIRED
+    emu.handle(_cmd(0, od.SET_AXIS_STATE, od.encode_set_axis_state(8)), 0.61)
+    assert emu.axis_state[0] == od.AxisState.IDLE  # the latched error keeps it out of closed loop
+    emu.handle(_cmd(0, od.CLEAR_ERRORS), 0.62)
+    emu.tick(0.63)
+    assert emu.axis_error == [0, 0x800, 0x800]  # cleared on node 0 only, and not re-latched (fed by the frame)
+    emu.handle(_cmd(0, od.SET_AXIS_STATE, od.encode_set_axis_state(8)), 0.64)
+    assert emu.axis_state[0] == od.AxisState.CLOSED_LOOP_CONTROL
+    emu.tick(0.64 + 0.49)
+    assert emu.axis_state[0] == od.AxisState.CLOSED_LOOP_CONTROL  # fed 0.49 s ago: still armed
+    emu.tick(0.64 + 0.51)
+    assert emu.axis_state[0] == od.AxisState.IDLE and emu.axis_error[0] == 0x800  # starved: bites again
+
+
+def test_odrive_keeps_its_input_torque_across_idle(pair: tuple[can.BusABC, can.BusABC]) -> None:
+    """Controller::input_torque_ survives IDLE → CLOSED_LOOP (Motor::arm → Controller::reset zeroes the torque
+    setpoint, not the input): a drive armed after a torque command applies it at once. The bring-up therefore
+    sends zero torque before it requests closed loop."""
+    bus, _ = pair
+    plant = FakePlant()
+    emu = ODriveEmulator(bus, plant, ODRIVE_WHEELS, encoder_rate_hz=0, heartbeat_rate_hz=0)
+    emu.handle(_cmd(0, od.SET_CONTROLLER_MODE, od.encode_set_controller_mode(1, 1)), 0.0)
+    emu.handle(_cmd(0, od.SET_INPUT_TORQUE, od.encode_input_torque(0.25)), 0.0)
+    assert plant.torques == (0.0, 0.0, 0.0)  # IDLE: nothing applied
+    emu.handle(_cmd(0, od.SET_AXIS_STATE, od.encode_set_axis_state(8)), 0.0)
+    assert plant.torques == (0.5, 0.0, 0.0)  # 0.25 N·m · gear 2, applied on arming
+
+
+def test_odrive_persistent_fault_comes_back_after_clear_errors(pair: tuple[can.BusABC, can.BusABC]) -> None:
+    bus, probe = pair
+    emu = ODriveEmulator(bus, FakePlant(), ODRIVE_WHEELS, encoder_rate_hz=0, heartbeat_rate_hz=10.0)
+    emu.inject_error(1, od.AxisError.ENCODER_FAILED, persistent=True)
+    emu.handle(_cmd(1, od.CLEAR_ERRORS), 0.0)
+    assert emu.axis_error[1] == 0  # cleared for a moment …
+    emu.tick(0.001)
+    assert emu.axis_error[1] == 0x100  # … and set again by the next check: the cause is still there
+    hb = {m.arbitration_id >> 5: od.decode_heartbeat(m.data)[:2] for m in _drain(probe)}
+    assert hb[1] == (0x100, 1)  # no heartbeat ever shows it cleared
+    emu.handle(_cmd(1, od.SET_AXIS_STATE, od.encode_set_axis_state(8)), 0.002)
+    assert emu.axis_state[1] == od.AxisState.IDLE
