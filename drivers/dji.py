@@ -26,7 +26,10 @@ from drivers.protocol import (
     REJECT_UNKNOWN_ID,
     REJECT_VALUE,
     MotorProtocol,
+    ProbeFrame,
     ProtocolConfigError,
+    Since,
+    Step,
 )
 from drivers.wheel import WheelConfig, WheelFeedback
 
@@ -275,6 +278,39 @@ class DJIProtocol(MotorProtocol):
 
     def feedback_ids(self) -> tuple[int, ...]:
         return tuple(self._index)
+
+    # ---- bring-up and probing --------------------------------------------------------------------
+
+    def bring_up_steps(self) -> list[Step]:
+        """DJI bring-up: every ESC's feedback id (0x200 + id) is on the bus.
+
+        A C620 has no state to set: it applies every current command it gets (:attr:`commands_arm`), and the
+        bring-up's zero-current commands at the control rate keep its ~100 ms command timeout from cutting
+        the output while the loop starts.
+        """
+        self._require_configured()
+        ids = [w.node_id for w in self._wheels]
+
+        def present(fb: WheelFeedback, i: int, since: Since) -> bool:
+            return bool(fb.motion_count[i] > 0)
+
+        def absent(fb: WheelFeedback, i: int, since: Since) -> str:
+            return (f"no feedback frame 0x{feedback_id(ids[i]):03X} — check: the ESC is powered (its LED blinks); "
+                    f"CAN H/L wired to it and the bus terminated (120 Ω at both ends); its ESC id is {ids[i]} "
+                    "(the green LED blinks the id; set it in the ESC's ID-setting mode with its button); "
+                    "the link at 1 Mbit/s")
+
+        return [Step("presence", done=present, problem=absent, wall_clock=True)]
+
+    def probe_frame(self, msg: can.Message) -> ProbeFrame | None:
+        if msg.is_extended_id or msg.is_remote_frame or msg.is_error_frame or msg.is_fd or len(msg.data) != 8:
+            return None
+        esc = msg.arbitration_id - FEEDBACK_ID_BASE
+        if not MIN_ESC_ID <= esc <= MAX_ESC_ID:
+            return None
+        angle, rpm, current, temperature = decode_feedback(msg.data)
+        return ProbeFrame(esc, "feedback", f"angle {angle}, {rpm} rpm, current {raw_to_current(current):.2f} A, "
+                          f"{temperature} °C")
 
     def cycle_frames(self) -> tuple[tuple[int, ...], tuple[int, ...]]:
         return (8,) * len(self._tx), (8,) * self.n_wheels

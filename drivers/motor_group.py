@@ -83,6 +83,8 @@ class MotorGroup:
         self._seen = [False] * n
         #: when set, every frame sent gets this timestamp (a lockstep HIL stamps its simulated time)
         self.tx_timestamp: float | None = None
+        #: when set, called with every rejected frame and its code (the bring-up notes unconfigured node ids)
+        self.on_reject: Callable[[can.Message, int], None] | None = None
         self.tx = 0
         self.rx = 0
         self.rejected = 0
@@ -151,6 +153,8 @@ class MotorGroup:
         if i < 0:
             self.rejected += 1
             self.reject_counts[-i] += 1
+            if self.on_reject is not None:
+                self.on_reject(msg, i)
             return i
         count = fb.motion_count[i]
         if count != self._seen_count[i]:  # a motion frame (not a status frame): convert to the wheel side
@@ -224,7 +228,7 @@ class MotorGroup:
         Returns :meth:`ready` (without ``timeout``: as known from frames read so far).
         """
         for msg in self.protocol.startup_messages():
-            self._send_reliably(msg)
+            self.send_reliably(msg)
         if timeout is not None:
             end = self._clock() + timeout
             while not self.ready():
@@ -237,14 +241,14 @@ class MotorGroup:
     def stop(self) -> None:
         """Zero the torques and disable the drives (protocol's stop frames); safe to call repeatedly."""
         for msg in self.protocol.stop_messages():
-            self._send_reliably(msg)
+            self.send_reliably(msg)
 
     def reset_counters(self) -> None:
         self.tx = self.rx = self.rejected = self.dropped = 0
         for i in range(len(self.reject_counts)):
             self.reject_counts[i] = 0
 
-    def _send_reliably(self, msg: can.Message, timeout: float = 0.1) -> bool:
+    def send_reliably(self, msg: can.Message, timeout: float = 0.1) -> bool:
         """Send outside the cycle, retrying a full transmit queue for up to ``timeout`` [s]."""
         if self.tx_timestamp is not None:
             msg.timestamp = self.tx_timestamp

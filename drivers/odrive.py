@@ -34,7 +34,10 @@ from drivers.protocol import (
     REJECT_UNKNOWN_ID,
     REJECT_VALUE,
     MotorProtocol,
+    ProbeFrame,
     ProtocolConfigError,
+    Since,
+    Step,
 )
 from drivers.wheel import WheelConfig, WheelFeedback
 
@@ -113,6 +116,25 @@ class AxisError(IntFlag):
     HOMING_WITHOUT_ENDSTOP = 0x20000
     OVER_TEMP = 0x40000
     UNKNOWN_POSITION = 0x80000
+
+
+def error_names(code: int) -> str:
+    """``0x800 (WATCHDOG_TIMER_EXPIRED)``: an axis error word with the names of its bits."""
+    if not code:
+        return "0x0 (none)"
+    names = [f.name for f in AxisError if f.value and code & f.value]
+    unknown = code & ~sum(f.value for f in AxisError)
+    if unknown:
+        names.append(f"0x{unknown:x}")
+    return f"0x{code:x} ({' | '.join(n or '?' for n in names)})"
+
+
+def state_name(state: int) -> str:
+    """``CLOSED_LOOP_CONTROL`` (or the number, for a state the DBC does not name)."""
+    try:
+        return AxisState(state).name
+    except ValueError:
+        return f"state {state}" if state >= 0 else "no heartbeat yet"
 
 
 # plain ints for the hot paths
@@ -251,6 +273,8 @@ class ODriveProtocol(MotorProtocol):
     """
 
     name = "odrive"
+    #: an IDLE axis ignores torque commands: only Set_Axis_State CLOSED_LOOP_CONTROL enables the power stage
+    commands_arm = False
 
     def __init__(self, realtime_stamps: bool = True) -> None:
         super().__init__(realtime_stamps)
@@ -311,6 +335,7 @@ class ODriveProtocol(MotorProtocol):
             out.axis_error[i] = err
             out.axis_state[i] = state
             out.status_stamp[i] = msg.timestamp
+            out.status_count[i] += 1
             return i
         cmd = arb & CMD_MASK
         if cmd == HEARTBEAT or cmd == GET_ENCODER_ESTIMATES:
@@ -353,3 +378,97 @@ class ODriveProtocol(MotorProtocol):
     def wheel_ready(self, fb: WheelFeedback, i: int) -> bool:
         """The last heartbeat says CLOSED_LOOP_CONTROL with no axis error."""
         return bool(fb.axis_state[i] == _CLOSED_LOOP and fb.axis_error[i] == 0)
+
+    # ---- bring-up and probing --------------------------------------------------------------------
+
+    def bring_up_steps(self) -> list[Step]:
+        """ODrive bring-up (fw 0.5.x CANSimple), in order:
+
+        1. *presence*: every axis sends heartbeats and encoder estimates (its cyclic frames);
+        2. *clear errors*: Clear_Errors, Set_Controller_Mode TORQUE_CONTROL / PASSTHROUGH and a zero torque; a
+           heartbeat sent after them must show no axis error (an idle drive whose watchdog is enabled has
+           latched WATCHDOG_TIMER_EXPIRED, 0x800: cleared here; a fault whose cause remains comes back);
+        3. *closed loop*: zero torque again (the drive keeps its last input torque and applies it when it
+           arms), then Set_Axis_State CLOSED_LOOP_CONTROL; a later heartbeat must show the state;
+        4. *watchdog*: one more heartbeat, still CLOSED_LOOP_CONTROL without error, while the bring-up feeds
+           every axis a zero torque each control period: the drives' CAN watchdog is armed and fed, and the
+           loop's first command follows the last of these within a period.
+
+        CANSimple 0.5 cannot set ``axis.config.enable_watchdog`` / ``watchdog_timeout``: configure them once
+        with odrivetool (README, "On the robot").
+        """
+        self._require_configured()
+        ids = [w.node_id for w in self._wheels]
+        zero = encode_input_torque(0.0)
+        mode = encode_set_controller_mode(ControlMode.TORQUE_CONTROL, InputMode.PASSTHROUGH)
+        closed = encode_set_axis_state(AxisState.CLOSED_LOOP_CONTROL)
+
+        def present(fb: WheelFeedback, i: int, since: Since) -> bool:
+            return bool(fb.status_count[i] > 0 and fb.motion_count[i] > 0)
+
+        def absent(fb: WheelFeedback, i: int, since: Since) -> str:
+            hb, enc = fb.status_count[i] > 0, fb.motion_count[i] > 0
+            if hb and not enc:
+                return ("heartbeats but no encoder estimates (Get_Encoder_Estimates) — set "
+                        "axis.config.can.encoder_rate_ms (e.g. the control period in ms) and save the configuration")
+            if enc and not hb:
+                return ("encoder estimates but no heartbeat — set axis.config.can.heartbeat_rate_ms (e.g. 100) "
+                        "and save the configuration")
+            return (f"no heartbeat and no encoder estimates — check: the drive is powered; CAN H/L wired to it "
+                    f"and the bus terminated (120 Ω at both ends); axis.config.can.node_id = {ids[i]}; "
+                    "odrv.can.config.baud_rate equal to the link's bit rate")
+
+        def cleared(fb: WheelFeedback, i: int, since: Since) -> bool:
+            return since.status(fb, i) and fb.axis_error[i] == 0
+
+        def not_cleared(fb: WheelFeedback, i: int, since: Since) -> str:
+            if not since.status(fb, i):
+                return "no heartbeat after Clear_Errors (the drive stopped sending)"
+            return (f"axis error {error_names(int(fb.axis_error[i]))} is still reported after Clear_Errors — "
+                    "its cause is still there: read the motor/encoder/controller errors with odrivetool "
+                    "(dump_errors(odrv0)) and fix it")
+
+        def closed_loop(fb: WheelFeedback, i: int, since: Since) -> bool:
+            return since.status(fb, i) and self.wheel_ready(fb, i)
+
+        def not_closed_loop(fb: WheelFeedback, i: int, since: Since) -> str:
+            err = int(fb.axis_error[i])
+            what = (f"did not enter CLOSED_LOOP_CONTROL (heartbeat: {state_name(int(fb.axis_state[i]))}, "
+                    f"axis error {error_names(err)})")
+            if err & AxisError.WATCHDOG_TIMER_EXPIRED:
+                return (what + " — its CAN watchdog expired: is axis.config.watchdog_timeout shorter than the "
+                        "control period, or the bus too loaded to deliver the commands?")
+            return (what + " — is the motor calibrated and the encoder ready (motor.config.pre_calibrated and "
+                    "encoder.config.pre_calibrated, or a start-up calibration)? Try "
+                    "`odrv0.axis0.requested_state = AXIS_STATE_CLOSED_LOOP_CONTROL` in odrivetool")
+
+        def lost_closed_loop(fb: WheelFeedback, i: int, since: Since) -> str:
+            return (f"left CLOSED_LOOP_CONTROL while fed a zero torque every control period (heartbeat: "
+                    f"{state_name(int(fb.axis_state[i]))}, axis error {error_names(int(fb.axis_error[i]))})")
+
+        return [
+            Step("presence", done=present, problem=absent, wall_clock=True),
+            Step("clear errors", done=cleared, problem=not_cleared,
+                 frames=lambda i: [message(ids[i], CLEAR_ERRORS), message(ids[i], SET_CONTROLLER_MODE, mode),
+                                   message(ids[i], SET_INPUT_TORQUE, zero)]),
+            Step("closed loop", done=closed_loop, problem=not_closed_loop, arms=True,
+                 frames=lambda i: [message(ids[i], SET_INPUT_TORQUE, zero),
+                                   message(ids[i], SET_AXIS_STATE, closed)]),
+            Step("watchdog", done=closed_loop, problem=lost_closed_loop),
+        ]
+
+    def probe_frame(self, msg: can.Message) -> ProbeFrame | None:
+        if msg.is_extended_id or msg.is_remote_frame or msg.is_error_frame or msg.is_fd or len(msg.data) != 8:
+            return None
+        node, cmd = split_id(msg.arbitration_id)
+        if cmd == HEARTBEAT:
+            err, state, motor, encoder, ctrl, _traj = decode_heartbeat(msg.data)
+            flags = [n for n, f in (("motor", motor), ("encoder", encoder), ("controller", ctrl)) if f]
+            summary = f"{state_name(state)}, axis error {error_names(err)}"
+            if flags:
+                summary += f", {'/'.join(flags)} error flag"
+            return ProbeFrame(node, "heartbeat", summary, err)
+        if cmd == GET_ENCODER_ESTIMATES:
+            pos, vel = decode_encoder_estimates(msg.data)
+            return ProbeFrame(node, "encoder", f"pos {pos:.3f} rev, vel {vel:.3f} rev/s")
+        return None

@@ -12,7 +12,8 @@ from __future__ import annotations
 
 import importlib
 from abc import ABC, abstractmethod
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass
 from typing import ClassVar
 
 import can
@@ -48,6 +49,74 @@ REJECT_REASONS: tuple[str, ...] = (
 
 class ProtocolConfigError(ValueError):
     """A protocol was asked for by a wrong name or configured with wheels it cannot drive."""
+
+
+# --------------------------------------------------------------------------------------------------
+# Bring-up steps and probing: what a protocol declares, what drivers.bringup / drivers.probe run
+# --------------------------------------------------------------------------------------------------
+
+
+class Since:
+    """Per-wheel feedback counters at the start of a bring-up step: "a frame received after the request"."""
+
+    __slots__ = ("motion_count", "status_count")
+
+    def __init__(self, fb: WheelFeedback) -> None:
+        self.status_count = fb.status_count.copy()
+        self.motion_count = fb.motion_count.copy()
+
+    def status(self, fb: WheelFeedback, i: int) -> bool:
+        """Wheel ``i`` sent a status frame (ODrive heartbeat) since the step began."""
+        return bool(fb.status_count[i] > self.status_count[i])
+
+    def motion(self, fb: WheelFeedback, i: int) -> bool:
+        """Wheel ``i`` sent motion feedback since the step began."""
+        return bool(fb.motion_count[i] > self.motion_count[i])
+
+
+@dataclass(frozen=True)
+class Step:
+    """One step of a protocol's bring-up: frames to send to each wheel, then what each wheel must report.
+
+    Attributes
+    ----------
+    name : str
+        What the step does, for messages ("clear errors", "closed loop").
+    done : callable (fb, i, since) -> bool
+        Wheel ``i`` has completed the step (``since``: counters at the step's start).
+    problem : callable (fb, i, since) -> str
+        Why wheel ``i`` has not, and what to check (the runner prefixes "wheel i (node n): ").
+    frames : callable (i) -> list of can.Message, or None
+        Frames for wheel ``i`` when the step begins, resent to the wheels not yet done every ``retry_s``.
+    arms : bool
+        The frames may enable a power stage: from this step on, the stop sequence is owed.
+    wall_clock : bool
+        The step waits on the wall clock (drives appearing on the bus: power-up, a plant process starting),
+        not on the drives' clock (their state changes).
+    retry_s : float
+        Resend interval [s] (a frame lost on the bus, a drive that was still booting).
+    """
+
+    name: str
+    done: Callable[[WheelFeedback, int, Since], bool]
+    problem: Callable[[WheelFeedback, int, Since], str]
+    frames: Callable[[int], list[can.Message]] | None = None
+    arms: bool = False
+    wall_clock: bool = False
+    retry_s: float = 0.5
+
+
+@dataclass(frozen=True)
+class ProbeFrame:
+    """What one frame of a protocol says about its node, for ``omr probe`` (any node id, configured or not)."""
+
+    node_id: int
+    #: frame kind: "heartbeat", "encoder", "feedback"…
+    kind: str
+    #: one line of what it reports (state, errors, speed…)
+    summary: str
+    #: the error word it reports (0 = none), None if the frame carries none
+    error: int | None = None
 
 
 # --------------------------------------------------------------------------------------------------
@@ -112,6 +181,9 @@ class MotorProtocol(ABC):
 
     #: Registry name, as in :data:`PROTOCOLS` and the config's ``protocol:`` key.
     name: ClassVar[str] = ""
+    #: a torque (current) command may move the motor whatever state the drive is in (no power stage to enable
+    #: first): the stop sequence is owed from the first command sent
+    commands_arm: ClassVar[bool] = True
 
     def __init__(self, realtime_stamps: bool = True) -> None:
         self._wheels: tuple[WheelConfig, ...] = ()
@@ -194,6 +266,31 @@ class MotorProtocol(ABC):
     def wheel_ready(self, fb: WheelFeedback, i: int) -> bool:
         """True if wheel ``i`` reports that it applies torque commands (default: it has sent feedback)."""
         return bool(fb.motion_count[i] > 0)
+
+    def bring_up_steps(self) -> list[Step]:
+        """The bring-up, from power-on to accepting torque commands (default: every wheel's motion feedback).
+
+        Run by :class:`drivers.bringup.BringUp`, which also keeps every drive fed with zero-torque commands at
+        the control rate from its first step to the loop's first cycle.
+        """
+        self._require_configured()
+        return [
+            Step(
+                "presence",
+                done=lambda fb, i, since: bool(fb.motion_count[i] > 0),
+                problem=lambda fb, i, since: "no feedback frame (powered? CAN wired and terminated? node id?)",
+                wall_clock=True,
+            )
+        ]
+
+    def node_of(self, msg: can.Message) -> int | None:
+        """Node id of a frame this protocol's drives send, whether configured or not (None: not such a frame)."""
+        probe = self.probe_frame(msg)
+        return None if probe is None else probe.node_id
+
+    def probe_frame(self, msg: can.Message) -> ProbeFrame | None:
+        """What ``msg`` says about its node if it is a frame this protocol's drives send (any node id)."""
+        return None
 
     def can_filters(self) -> list[dict[str, int | bool]]:
         """python-can filter list matching exactly :meth:`feedback_ids` (standard frames)."""

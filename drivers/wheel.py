@@ -95,6 +95,8 @@ class WheelFeedback:
         Last status (ODrive heartbeat) reported; ``STATE_UNKNOWN`` / 0 where none.
     status_stamp : ndarray of float
         Bus timestamp of the last status frame; NaN before the first.
+    status_count : ndarray of int
+        Number of status frames decoded per wheel (the bring-up waits for one *after* a request).
     """
 
     __slots__ = (
@@ -110,6 +112,7 @@ class WheelFeedback:
         "rx_time",
         "speed",
         "stamp",
+        "status_count",
         "status_stamp",
         "temperature",
         "torque",
@@ -132,6 +135,7 @@ class WheelFeedback:
         self.axis_state = np.full(n, STATE_UNKNOWN, dtype=np.int64)
         self.axis_error = np.zeros(n, dtype=np.int64)
         self.status_stamp = np.full(n, np.nan)
+        self.status_count = np.zeros(n, dtype=np.int64)
 
     def reset(self) -> None:
         """Forget every measurement; the arrays are kept (views stay valid), their values reset in place."""
@@ -141,5 +145,6 @@ class WheelFeedback:
             a.fill(np.nan)
         self.fresh.fill(False)
         self.motion_count.fill(0)
+        self.status_count.fill(0)
         self.axis_state.fill(STATE_UNKNOWN)
         self.axis_error.fill(0)

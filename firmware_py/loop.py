@@ -107,16 +107,36 @@ class ControlLoop:
         self.angle_now = np.zeros(3)  # realtime: wheel angles carried forward to the cycle's time
         self.telemetry = TelemetryRing(TELEMETRY_COLUMNS, cfg.loop.telemetry_rows)
         self._row = np.zeros(len(TELEMETRY_COLUMNS))
+        #: the running loop's statistics (deadline misses…), for a status monitor; set by :meth:`run`
+        self.stats: LoopStats | None = None
 
-    def run(self, duration: float) -> LoopResult:
+    def prepare(self, duration: float) -> None:
+        """Allocate what a run of ``duration`` s needs (the per-cycle timing arrays), unless already there.
+
+        :class:`~firmware_py.runtime.Runtime` calls it before the bring-up: nothing is allocated between the
+        drives' arming and the first cycle (a large allocation under mlockall faults every page in).
+        """
+        need = round(duration / self.Ts) + self.safety.cfg.stop_cycles + 16
+        if self.stats is None or self.stats.step_s.shape[0] < need:
+            self.stats = LoopStats(need)
+        else:
+            self.stats.reset()
+
+    def run(self, duration: float, freeze_gc: bool | None = None) -> LoopResult:
         """Run for ``duration`` seconds of loop time, or until the supervisor stops the loop.
 
         The run ends with a safe stop in every case (``completed`` at the end of the horizon): zero torque
         for ``safety.stop_cycles`` cycles, sent before this returns.
+
+        ``freeze_gc`` (default ``loop.gc_freeze``): collect, freeze and disable the garbage collector for the
+        run, and restore it after. :class:`~firmware_py.runtime.Runtime` does that itself before the bring-up
+        and passes False.
         """
         Ts = self.Ts
         n = round(duration / Ts)
-        stats = LoopStats(n + self.safety.cfg.stop_cycles + 16)
+        self.prepare(duration)
+        stats = self.stats
+        assert stats is not None
         lockstep = self.clock_mode == "lockstep"
         in_process = self.after_send is not None
         wait_s = 0.0 if in_process else self.cfg.loop.lockstep_timeout_s
@@ -131,7 +151,8 @@ class ControlLoop:
         angle_now = self.angle_now
         wall = time.time  # the clock of bus timestamps (python-can: kernel or send time, time.time() base)
         gc_was = gc.isenabled()
-        if self.cfg.loop.gc_freeze:
+        freeze = self.cfg.loop.gc_freeze if freeze_gc is None else freeze_gc
+        if freeze:
             gc.collect()
             gc.freeze()
             gc.disable()
@@ -223,7 +244,7 @@ class ControlLoop:
                     stats.record(t_done - t_wake, late)
                     k += 1
         finally:
-            if self.cfg.loop.gc_freeze:
+            if freeze:
                 gc.unfreeze()
                 if gc_was:
                     gc.enable()

@@ -10,6 +10,7 @@ the robot never relies on that promise alone. It
   one place the torque limit is enforced (the codecs only keep a command encodable; the saturation inside
   eq. 26 is the law's model of the actuator, needed by its auxiliary system eq. 23);
 * runs the safe stop: zero torque to every axis, repeated for ``stop_cycles`` cycles (:meth:`stopping_cycle`);
+  SIGINT, SIGTERM and SIGHUP request it (:func:`install_signal_handlers`);
 * reports the outcome for metrics.json (:meth:`summary`).
 
 States::
@@ -278,6 +279,23 @@ class SafetySupervisor:
             self.state = RUNNING
         return problems
 
+    def startup_result(self, problems: Sequence[str]) -> list[str]:
+        """The outcome of a bring-up that already named its problems (one line each, wheel and node id):
+        none → ``running``; else ``fault`` (zero torque is still sent for stop_cycles cycles).
+
+        Returns the problems (with one added if the supervisor is not ``starting``)."""
+        out = list(problems)
+        if self.state != STARTING:
+            out.insert(0, f"startup_check: the supervisor is {self.state}, not starting (call reset() first)")
+        if out:
+            self.startup_problems = out
+            if self.state == STARTING:
+                self.state = FAULT
+                self._begin_stop(_T_STARTUP, "startup", math.nan, math.nan)
+        else:
+            self.state = RUNNING
+        return out
+
     # ---- the cycle -------------------------------------------------------------------------------
 
     def check(
@@ -446,6 +464,12 @@ class SafetySupervisor:
         return self.state == STOPPING
 
     @property
+    def request_text(self) -> str:
+        """The pending request in words (``"SIGTERM"``), "" if none."""
+        req = self._request
+        return "" if req is None else (req[1] or req[0])
+
+    @property
     def stop_requested(self) -> bool:
         """A stop was requested (signal) and not yet acted on (e.g. poll it while waiting at start-up)."""
         return self._request is not None
@@ -541,9 +565,10 @@ class SafetySupervisor:
 
 
 def install_signal_handlers(
-    supervisor: SafetySupervisor, signals: Sequence[int] = (signal.SIGINT, signal.SIGTERM)
+    supervisor: SafetySupervisor, signals: Sequence[int] = (signal.SIGINT, signal.SIGTERM, signal.SIGHUP)
 ) -> Callable[[], None]:
-    """Make SIGINT/SIGTERM request an orderly stop of ``supervisor``; returns a function restoring the old ones.
+    """Make SIGINT/SIGTERM/SIGHUP request an orderly stop of ``supervisor``; returns a function restoring the
+    old handlers. SIGHUP is what a dropped SSH session sends: it ends in the same safe stop as SIGTERM.
 
     The handler only stores the request; the loop's next :meth:`SafetySupervisor.check` begins the stop
     (zero torque, then the loop ends, the bus is shut down and telemetry written). Call from the main

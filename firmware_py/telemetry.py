@@ -122,6 +122,19 @@ class TelemetryRing:
             out = np.concatenate((self.data[self._next :], self.data[: self._next]))
         return out.copy() if cols is None else out[:, cols].copy()
 
+    def since(self, count: int, columns: Sequence[int] | None = None) -> np.ndarray:
+        """Copy of the rows written since the ring's ``count`` was ``count`` (at most the retained ones), oldest
+        first; optionally only the column indices given. For a monitor in another thread: a row being written
+        meanwhile may be read half-updated (fine for a status line, not for results)."""
+        end = self.count
+        n = min(max(0, end - count), self.capacity)
+        if n == 0:
+            return np.zeros((0, self._ncols if columns is None else len(columns)))
+        cap = self.capacity
+        idx = (np.arange(end - n, end) % cap)
+        rows = self.data[idx]
+        return rows if columns is None else rows[:, list(columns)]
+
     def as_dict(self) -> dict[str, np.ndarray]:
         """Retained rows as {column name: 1-D array}, oldest first."""
         snap = self.snapshot()

@@ -82,6 +82,14 @@ class LoopStats:
         self._last_wake = 0.0
         self._i = 0
 
+    def reset(self) -> None:
+        """Forget every recorded cycle (the arrays are kept)."""
+        self.cycles = 0
+        self.deadline_misses = 0
+        self._first_wake = 0.0
+        self._last_wake = 0.0
+        self._i = 0
+
     def record(self, step_s: float, lateness_s: float, missed: bool = False, t_wake: float | None = None) -> None:
         """Record one cycle.
 

@@ -108,6 +108,10 @@ class DJIEmulator(MotorDriverEmulator):
                 "command_timeout_s": h.watchdog_timeout_s or 0.1, "seed": h.seed}
 
     @property
+    def cyclic_motion(self) -> bool:
+        return self._feedback.period > 0.0
+
+    @property
     def currents_A(self) -> list[float]:
         """Currents being applied [A]."""
         return [r * self._A_per_raw for r in self.current_raw]

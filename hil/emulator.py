@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import heapq
 import importlib
+import math
 from abc import ABC, abstractmethod
 from collections.abc import Callable, Iterable, Sequence
 from typing import ClassVar, Protocol
@@ -112,6 +113,9 @@ class MotorDriverEmulator(ABC):
         self.dropped = 0
         self._pending: list[tuple[float, int, can.Message]] = []
         self._seq = 0
+        #: frames are never stamped earlier than this (a lockstep bring-up runs before t = 0 and stamps 0:
+        #: CAN log formats keep times from the log's start, and a lockstep log's times are the loop's)
+        self.stamp_floor = -math.inf
 
     # ---- public ----------------------------------------------------------------------------------
 
@@ -158,6 +162,11 @@ class MotorDriverEmulator(ABC):
         """
         return {}
 
+    @property
+    def cyclic_motion(self) -> bool:
+        """The drives send their motion feedback by themselves at a fixed rate (else: :meth:`feedback_now`)."""
+        return False
+
     @abstractmethod
     def is_torque_command(self, msg: can.Message) -> bool:
         """True if ``msg`` is a torque (current) command to one of these drives, whatever its payload."""
@@ -189,8 +198,8 @@ class MotorDriverEmulator(ABC):
             self.plant.set_wheel_torques(t[0], t[1], t[2])
 
     def _emit(self, msg: can.Message, now: float) -> None:
-        """Send ``msg`` (stamped ``now``) through the fault hook, if any."""
-        msg.timestamp = now
+        """Send ``msg`` (stamped ``now``, or :attr:`stamp_floor` if later) through the fault hook, if any."""
+        msg.timestamp = now if now >= self.stamp_floor else self.stamp_floor
         hook = self.frame_hook
         if hook is None:
             self._send(msg)

@@ -151,6 +151,10 @@ class ODriveEmulator(MotorDriverEmulator):
             "pos_noise_counts": h.pos_noise_counts, "vel_noise_rev_s": h.vel_noise, "seed": h.seed,
         }
 
+    @property
+    def cyclic_motion(self) -> bool:
+        return self._encoder.period > 0.0
+
     # ---- public extras ---------------------------------------------------------------------------
 
     def is_torque_command(self, msg: can.Message) -> bool:

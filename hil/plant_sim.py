@@ -16,6 +16,7 @@ import time
 import can
 import numpy as np
 
+from drivers.motor_group import MotorGroup
 from firmware_py.config import Config
 from firmware_py.drives import wheel_configs
 from firmware_py.timing import DeadlineClock
@@ -159,15 +160,66 @@ class PlantSimulator:
             em.tick(wall)
 
     def _handle_queued(self, now: float) -> None:
-        """Handle every frame already on the bus; the first torque command starts the experiment."""
+        """Handle every frame already on the bus; the first torque a drive applies starts the experiment (the
+        bring-up's zero-torque commands leave the robot standing at its initial state)."""
         em = self.emulator
         recv = em.bus.recv
         for _ in range(10_000):
             msg = recv(0.0)
             if msg is None:
                 break
-            if em.handle(msg, now) and not self.started and em.is_torque_command(msg):
+            if em.handle(msg, now) and not self.started and em.is_torque_command(msg) and any(em.wheel_torques):
                 self.started = True
 
     def true_state(self) -> np.ndarray:
         return np.array(self.body.s[:6])
+
+    def bring_up_wait(self, group: MotorGroup, t0: float = -1.0) -> LockstepBringUp:
+        """The bring-up's periods for a lockstep plant in this process (see :class:`LockstepBringUp`)."""
+        return LockstepBringUp(self, group, t0)
+
+
+class LockstepBringUp:
+    """A lockstep plant in the controller's process, during the bring-up (a :class:`drivers.bringup.Wait`).
+
+    The drives power up at simulated time ``t0`` < 0 and the bring-up runs on their clock, one control period
+    per :meth:`wait` (the emulator handles the commands, sends its cyclic frames and runs its watchdog; the
+    robot does not move: the plant integrates only in the loop's cycles). :meth:`finish` feeds zero torque up
+    to t = 0, where the loop starts, so that the drives' clock runs on without a jump. Frames before t = 0
+    are stamped 0 (CAN log formats count from the log's start; the log's times are the loop's). ``t0`` = −1 s
+    leaves ample time for the emulated bring-up (≈ 4 heartbeat periods, 0.4 s at 10 Hz).
+    """
+
+    simulated = True
+
+    def __init__(self, plant: PlantSimulator, group: MotorGroup, t0: float) -> None:
+        assert plant.lockstep, "LockstepBringUp needs a lockstep PlantSimulator"
+        self.plant, self.group = plant, group
+        self.Ts = plant.Ts
+        self.k0 = -round(-t0 / self.Ts)  # t = k·Ts on the same grid as the loop's
+        self.k = self.k0
+        plant.emulator.stamp_floor = 0.0  # before the experiment's clock starts, frames are stamped 0
+        group.tx_timestamp = 0.0
+        plant.emulator.tick(self.t)  # power-on
+
+    @property
+    def t(self) -> float:
+        return self.k * self.Ts
+
+    def wait(self) -> None:
+        self.k += 1
+        t = self.t
+        em = self.plant.emulator
+        em.pump(t)  # the commands sent at t − Ts, then the frames due by t
+        if not em.cyclic_motion:
+            em.feedback_now(t)  # lockstep: one motion feedback per period
+        self.group.collect(time.monotonic())  # what the drives sent (all of it is queued already)
+        self.group.tx_timestamp = max(t, 0.0)
+
+    def finish(self) -> None:
+        """Feed zero torque up to t = 0 (the loop's first cycle) and leave the first feedback at t = 0."""
+        zeros = (0.0,) * self.group.n_wheels
+        while self.k < 0:
+            self.group.send_torques(zeros)
+            self.wait()
+        self.plant.emulator.feedback_now(0.0)

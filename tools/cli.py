@@ -8,6 +8,7 @@ import sys
 from collections.abc import Sequence
 from pathlib import Path
 
+from drivers.bringup import StartupError
 from drivers.bus import BusOpenError
 from firmware_py.controllers import CONTROLLERS
 from firmware_py.schema import ConfigError
@@ -42,9 +43,10 @@ def _parser() -> argparse.ArgumentParser:
     pl.add_argument("--config", type=Path, default=None,
                     help="bounds from this config (default: bounds.json beside each trace, else embedded paper)")
 
-    from tools import cli_hil
+    from tools import cli_hil, cli_robot
 
     cli_hil.add_parsers(sub)
+    cli_robot.add_parsers(sub)
     return p
 
 
@@ -136,10 +138,10 @@ def main(argv: Sequence[str] | None = None) -> int:
     """Entry point of the ``omr`` console script."""
     parser = _parser()
     a = parser.parse_args(argv)  # bad arguments: argparse prints usage and exits 2
-    from tools import cli_hil
+    from tools import cli_hil, cli_robot
 
     handlers = {"sim": cmd_sim, "check-config": cmd_check_config, "describe-config": cmd_describe_config,
-                "plot": cmd_plot, **cli_hil.HANDLERS}
+                "plot": cmd_plot, **cli_hil.HANDLERS, **cli_robot.HANDLERS}
     try:
         return handlers[a.cmd](a)
     except ConfigError as e:
@@ -154,7 +156,13 @@ def main(argv: Sequence[str] | None = None) -> int:
     except BusOpenError as e:  # the bus named by config/arguments cannot be opened: say how to fix it
         print(f"omr {a.cmd}: {e}", file=sys.stderr)
         return 2
-    except HILSetupError as e:  # drives absent / not ready: the run could not start
+    except StartupError as e:  # the drives could not be brought up: the run did not start
+        print(f"omr {a.cmd}: the drives could not be brought up ({len(e.problems)} problem"
+              f"{'s' if len(e.problems) != 1 else ''}); nothing was left armed:", file=sys.stderr)
+        for line in e.problems:
+            print(f"  {line}", file=sys.stderr)
+        return 1
+    except HILSetupError as e:  # the plant side of a HIL run could not be set up (hub, plant process)
         print(f"omr {a.cmd}: {e}", file=sys.stderr)
         return 1
     except KeyboardInterrupt:

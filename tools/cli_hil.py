@@ -1,9 +1,9 @@
-"""``omr hil``, ``omr plant`` and ``omr run``: the controller on a CAN bus (HIL or the real robot)."""
+"""``omr hil`` and ``omr plant``: the controller against the plant simulator on a CAN bus (``omr run`` is
+tools/cli_robot.py)."""
 
 from __future__ import annotations
 
 import argparse
-import json
 from pathlib import Path
 from typing import Any
 
@@ -44,12 +44,7 @@ def add_parsers(sub: Any) -> None:
     p.add_argument("--faults", type=Path, default=None)
     p.add_argument("--log", type=Path, default=None, help="write the true state history here (.npz)")
     p.add_argument("--port", type=int, default=None, help="socketcand hub port")
-
-    r = sub.add_parser("run", help="the real robot (socketcan), with the safety supervisor")
-    r.add_argument("--config", type=Path, required=True)
-    r.add_argument("--controller", choices=CONTROLLER_NAMES, default="blf-dsc")
-    r.add_argument("--duration", type=float, default=None)
-    r.add_argument("--out", type=Path, default=Path("out/run"))
+    p.add_argument("--quiet", action="store_true", help="no status line")
 
 
 def _duration(v: float | None) -> None:
@@ -78,6 +73,11 @@ def cmd_hil(a: argparse.Namespace) -> int:
                    duration=a.duration, faults=a.faults, out=a.out, figures=not a.no_figures,
                    log_format=a.log_format, port=a.port)
     m, rc = run_hil(cfg, o)
+    folder = a.out / a.controller
+    if o.figures:
+        from tools import figures
+
+        figures.plot_dir(folder, cfg)
     print(summary_table([m]))
     lp, cn, es, sf = m["loop"], m["can"], m["estimator"], m["safety"]
     print(f"loop: {lp['clock']} {lp['rate_hz']:.0f} Hz, {lp['deadline_misses']} deadline misses, "
@@ -91,7 +91,6 @@ def cmd_hil(a: argparse.Namespace) -> int:
     print("estimator: velocity rms error " + ", ".join(f"{1000 * v:.2f}" for v in es["velocity_rms_error"])
           + " mm/s, mrad/s")
     print(f"safety: {sf['state']} ({sf['stop_reason']})")
-    folder = a.out / a.controller
     print(f"results: {folder}/metrics.json, trace.csv, can.{a.log_format}" + ("" if a.no_figures else ", *.png"))
     return rc
 
@@ -107,15 +106,4 @@ def cmd_plant(a: argparse.Namespace) -> int:
                      a.log, a.port)
 
 
-def cmd_run(a: argparse.Namespace) -> int:
-    from firmware_py.config import load_config
-    from hil.runner import run_robot
-
-    _duration(a.duration)
-    cfg = load_config(a.config)
-    m, rc = run_robot(cfg, a.controller, a.duration, a.out)
-    print(json.dumps(m["safety"]))
-    return rc
-
-
-HANDLERS: dict[str, Any] = {"hil": cmd_hil, "plant": cmd_plant, "run": cmd_run}
+HANDLERS: dict[str, Any] = {"hil": cmd_hil, "plant": cmd_plant}

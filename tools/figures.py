@@ -346,10 +346,12 @@ def _fig_errors(tb: Table, b: Bounds, name: str, adaptive: bool) -> Figure:
 
 def _fig_nn(tb: Table, b: Bounds, name: str) -> Figure:
     del b
-    fig, axs = _new_figure(3, 1, f"{name}: NN estimate F̂ vs true F + d", (9, 7.5))
+    truth = _has(tb, FTRUE_COLS)  # a robot's trace has no true F (only a simulator knows it)
+    fig, axs = _new_figure(3, 1, f"{name}: NN estimate F̂" + (" vs true F + d" if truth else ""), (9, 7.5))
     t = tb["t"]
     for i, ax in enumerate(axs[:, 0]):
-        _line(ax, t, tb[FTRUE_COLS[i]], color="k", lw=1.2, ls="--", label="true F + d")
+        if truth:
+            _line(ax, t, tb[FTRUE_COLS[i]], color="k", lw=1.2, ls="--", label="true F + d")
         _line(ax, t, tb[FHAT_COLS[i]], color="C0", lw=1.4, label="NN estimate F̂")
         ax.set_ylabel(f"{AXIS_LABEL[i]} [{ACC_UNIT[i]}]")
         _legend(ax, ncol=2)
