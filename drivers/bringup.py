@@ -6,8 +6,9 @@ ESC's feedback id). :class:`BringUp` runs them on a :class:`~drivers.motor_group
 
 * from its first period to the loop's first cycle it sends every drive a zero torque each control period,
   so that a drive's command watchdog never starves between the bring-up and the loop;
-* each step sends its frames, then waits, period by period, until every wheel reports what the step asks
-  (a frame received *after* the request); frames are resent to the wheels still pending every ``retry_s``;
+* each step first reads every frame already queued (a backlog from before the step answers nothing), sends
+  its frames, then waits, period by period, until every wheel reports what the step asks (a frame received
+  *after* the request); frames are resent to the wheels still pending every ``retry_s``;
 * a step that does not complete within its timeout ends the bring-up with one problem per pending wheel,
   naming the wheel, its node id, what it reports and what to check; frames from node ids no wheel is
   configured for are mentioned (a wrong node id is the usual mistake);
@@ -167,6 +168,7 @@ class BringUp:
         group.on_reject = self._note_reject
         try:
             for step in protocol.bring_up_steps():
+                self._drain()  # frames queued before the step (a backlog) must not count as answers to it
                 since = Since(fb)
                 pending = list(range(n))
                 k_step, w_step = k, time.monotonic()
@@ -215,6 +217,13 @@ class BringUp:
                 if key not in sent:  # one frame may serve several wheels (a DJI command frame)
                     sent.add(key)
                     self.group.send_reliably(msg)
+
+    def _drain(self, limit: int = 100_000) -> None:
+        """Decode every frame already received (the state they report is known; they answer no request)."""
+        poll = self.group.poll
+        for _ in range(limit):
+            if poll(0.0) is None:
+                break
 
     def _note_reject(self, msg: can.Message, code: int) -> None:
         if code == REJECT_NODE:

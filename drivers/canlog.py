@@ -32,6 +32,10 @@ class OneBusLog(can.Listener):
         self.writer.on_message_received(msg)
 
     def stop(self) -> None:
+        """Nothing: the Notifier calls this when it stops; :meth:`close` closes the writer (after the frames the
+        Notifier's thread had not read yet are written)."""
+
+    def close(self) -> None:
         self.writer.stop()
 
 
@@ -60,12 +64,20 @@ class CanLog:
         self._stopped = False
 
     def stop(self) -> None:
-        """Flush and close the log (idempotent: called on the normal path and again on every exit path)."""
+        """Write what is still queued, then flush and close the log (idempotent: called on the normal path and
+        again on every exit path). Every frame sent on the bus before this call is in the log: a send on a
+        virtual bus or a kernel socket queues the frame on every other end before it returns."""
         if self._stopped:
             return
         self._stopped = True
         try:
-            self._notifier.stop()  # also stops (flushes, closes) the writer
+            self._notifier.stop()
+            for _ in range(1_000_000):  # the frames the Notifier's thread had not read yet
+                msg = self._bus.recv(0.0)
+                if msg is None:
+                    break
+                self._writer.on_message_received(msg)
+            self._writer.close()
         finally:
             self._bus.shutdown()
 
