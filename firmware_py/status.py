@@ -104,6 +104,36 @@ class StatusLine:
             self.mode = "off"
 
 
+class Progress:
+    """Progress of a long computation, written by it (one attribute store now and then), read by a StatusLine.
+
+    Attributes
+    ----------
+    done, total : float
+        Work done and to do (steps, simulated seconds…).
+    label : str
+        What is being done (``"sim blf-dsc (1/3)"``).
+    """
+
+    __slots__ = ("done", "label", "t0", "total")
+
+    def __init__(self, total: float = 0.0, label: str = "") -> None:
+        self.done = 0.0
+        self.total = float(total)
+        self.label = label
+        self.t0 = time.monotonic()
+
+    def start(self, total: float, label: str) -> None:
+        self.done, self.total, self.label, self.t0 = 0.0, float(total), label, time.monotonic()
+
+    def __call__(self) -> str:
+        frac = min(1.0, self.done / self.total) if self.total > 0 else 0.0
+        bar = "#" * round(20 * frac)
+        elapsed = time.monotonic() - self.t0
+        eta = f", ~{elapsed * (1 - frac) / frac:.0f} s left" if frac > 0.02 else ""
+        return f"{self.label} [{bar:<20}] {100 * frac:3.0f} %{eta}"
+
+
 class LoopStatus:
     """The status text of a running control loop (see the module docstring).
 

@@ -162,6 +162,10 @@ class MotorDriverEmulator(ABC):
         """
         return {}
 
+    def status_text(self) -> str:
+        """The drives' state in a few words, for a status line ("" if there is nothing to say)."""
+        return ""
+
     @property
     def cyclic_motion(self) -> bool:
         """The drives send their motion feedback by themselves at a fixed rate (else: :meth:`feedback_now`)."""

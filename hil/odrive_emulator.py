@@ -155,6 +155,11 @@ class ODriveEmulator(MotorDriverEmulator):
     def cyclic_motion(self) -> bool:
         return self._encoder.period > 0.0
 
+    def status_text(self) -> str:
+        return "axes " + ", ".join(
+            f"{w.node_id}:{od.state_name(s)}" + (f" 0x{e:x}" if e else "")
+            for w, s, e in zip(self.wheels, self.axis_state, self.axis_error))
+
     # ---- public extras ---------------------------------------------------------------------------
 
     def is_torque_command(self, msg: can.Message) -> bool:

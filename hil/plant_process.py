@@ -20,12 +20,17 @@ from drivers.bus import open_bus
 from drivers.protocol import get_protocol
 from firmware_py.config import Config
 from firmware_py.drives import wheel_configs
+from firmware_py.status import StatusLine
 from hil.plant_sim import PlantSimulator
 
 
 def run_plant(cfg: Config, bus_kind: str, channel: str, protocol: str, clock: str, duration: float,
-              faults_path: Path | None, log: Path | None, port: int | None) -> int:
-    """``omr plant``: the plant simulator alone, answering on the bus until duration or SIGTERM."""
+              faults_path: Path | None, log: Path | None, port: int | None, status: str = "off") -> int:
+    """``omr plant``: the plant simulator alone, answering on the bus until ``duration`` or SIGINT/SIGTERM/SIGHUP.
+
+    ``status``: a status line (``tty``: rewritten in place; see :mod:`firmware_py.status`) with the drives'
+    time, the robot's time and pose, the frames handled and the drives' state.
+    """
     faults = None
     if faults_path is not None:
         from hil.faults import FaultInjector, load_faults
@@ -36,7 +41,7 @@ def run_plant(cfg: Config, bus_kind: str, channel: str, protocol: str, clock: st
     def on_signal(signum: int, frame: Any) -> None:
         stop.set()
 
-    old = {s: signal.signal(s, on_signal) for s in (signal.SIGINT, signal.SIGTERM)}
+    old = {s: signal.signal(s, on_signal) for s in (signal.SIGINT, signal.SIGTERM, signal.SIGHUP)}
     kw: dict[str, Any] = {"host": "127.0.0.1", "port": port or cfg.bus.port} if bus_kind == "socketcand" else {}
     try:
         with open_bus(bus_kind, channel, **kw) as bus:
@@ -49,11 +54,13 @@ def run_plant(cfg: Config, bus_kind: str, channel: str, protocol: str, clock: st
             timer = threading.Timer(duration, stop.set)
             timer.daemon = True
             timer.start()
+            monitor = StatusLine(plant.status_text, mode=status, period_s=0.5, prefix="omr plant: ")
             try:
-                if clock == "lockstep":
-                    plant.lockstep_serve(expected_frames=_torque_frames(cfg, protocol), stop=stop)
-                else:
-                    plant.run_realtime(stop, duration)
+                with monitor:
+                    if clock == "lockstep":
+                        plant.lockstep_serve(expected_frames=_torque_frames(cfg, protocol), stop=stop)
+                    else:
+                        plant.run_realtime(stop, duration)
             finally:
                 timer.cancel()
                 if log is not None:

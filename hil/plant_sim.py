@@ -174,6 +174,15 @@ class PlantSimulator:
     def true_state(self) -> np.ndarray:
         return np.array(self.body.s[:6])
 
+    def status_text(self) -> str:
+        """One line for ``omr plant``'s status (read from another thread)."""
+        em = self.emulator
+        s = self.body.s
+        robot = (f"robot t {self.t:6.2f} s at ({s[0]:+.3f} m, {s[1]:+.3f} m, {s[2]:+.3f} rad)" if self.started
+                 else "robot waiting for the first torque")
+        drives = em.status_text()
+        return f"{robot} | frames rx {em.rx} tx {em.tx}" + (f" | {drives}" if drives else "")
+
     def bring_up_wait(self, group: MotorGroup, t0: float = -1.0) -> LockstepBringUp:
         """The bring-up's periods for a lockstep plant in this process (see :class:`LockstepBringUp`)."""
         return LockstepBringUp(self, group, t0)

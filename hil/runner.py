@@ -38,6 +38,7 @@ from firmware_py.metrics import TRACE_COLUMNS, write_metrics, write_trace
 from firmware_py.outputs import estimate, loop_metrics
 from firmware_py.outputs import signal as loop_signal
 from firmware_py.runtime import RunResult, Runtime
+from firmware_py.status import LoopStatus, StatusLine
 from hil.buses import IN_PROCESS
 from hil.errors import HILSetupError
 from hil.plant_sim import PlantSimulator
@@ -61,6 +62,8 @@ class HILOptions:
     figures: bool = True
     log_format: str = "blf"
     port: int | None = None
+    #: the status line while running: ``off``, ``tty`` (rewritten in place) or ``lines`` (firmware_py.status)
+    status: str = "off"
 
 
 def effective_config(cfg: Config, o: HILOptions) -> Config:
@@ -163,10 +166,13 @@ def run_hil(cfg: Config, o: HILOptions) -> tuple[dict[str, Any], int]:
                                     "(see plant.stderr in the output folder)")
             return ""
 
+        monitor = StatusLine(LoopStatus(runtime.loop, runtime.safety, cfg.dsc.kb1, cfg.dsc.kb2, duration),
+                             mode=o.status, period_s=0.5 if o.status == "tty" else 1.0, prefix="omr hil: ")
         with runtime.session():
             try:
-                rr = runtime.run(duration, wait, abort=plant_process_died, prime=proc is not None and lockstep,
-                                 presence_timeout_s=PLANT_START_TIMEOUT_S if proc is not None else None)
+                with monitor:
+                    rr = runtime.run(duration, wait, abort=plant_process_died, prime=proc is not None and lockstep,
+                                     presence_timeout_s=PLANT_START_TIMEOUT_S if proc is not None else None)
             finally:
                 plant_stop.set()
                 if plant_thread is not None:

@@ -18,6 +18,7 @@ from firmware_py.controllers import SIGNALS, Controller, make_controller
 from firmware_py.controllers.base import N_SIGNALS
 from firmware_py.metrics import TRACE_COLUMNS, run_metrics, write_metrics, write_trace
 from firmware_py.model import WHEEL_ANGLES
+from firmware_py.status import Progress
 from hil.plant import RigidBodyPlant
 
 # columns of the in-memory log: t, x1, x2, controller signals
@@ -71,8 +72,13 @@ def true_drift(cfg: Config, t: np.ndarray, x1: np.ndarray, x2: np.ndarray) -> np
     return out
 
 
-def simulate(cfg: Config, controller: str | Controller, duration: float | None = None) -> SimResult:
-    """Run one controller on the plant for ``duration`` (default: ``sim.horizon``)."""
+def simulate(cfg: Config, controller: str | Controller, duration: float | None = None,
+             progress: Progress | None = None) -> SimResult:
+    """Run one controller on the plant for ``duration`` (default: ``sim.horizon``).
+
+    ``progress``: its ``done`` is set to the step count every 1024 steps (and ``total`` to the steps to do),
+    for a status line drawn by another thread.
+    """
     ctrl = make_controller(controller, cfg) if isinstance(controller, str) else controller
     Ts = cfg.sim.Ts
     n = round((duration if duration is not None else cfg.sim.horizon) / Ts)
@@ -84,7 +90,11 @@ def simulate(cfg: Config, controller: str | Controller, duration: float | None =
     x1, x2, sig = plant.x1, plant.x2, ctrl.signals
     w0 = time.perf_counter()
     k = 0
+    if progress is not None:
+        progress.total = n
     for k in range(n):
+        if progress is not None and not k & 1023:
+            progress.done = k
         t = k * Ts
         tau = step(t, x1, x2)
         row = log[k]

@@ -31,6 +31,7 @@ def _parser() -> argparse.ArgumentParser:
     s.add_argument("--out", type=Path, default=Path("out/sim"), help="output folder (default out/sim)")
     s.add_argument("--duration", type=float, default=None, help="run length [s] (default: sim.horizon)")
     s.add_argument("--no-figures", action="store_true", help="skip the PNG figures")
+    s.add_argument("--quiet", action="store_true", help="no progress line (there is none when not on a terminal)")
 
     c = sub.add_parser("check-config", help="validate a config file; exit 0 or 2")
     c.add_argument("file", type=Path)
@@ -61,13 +62,18 @@ def cmd_sim(a: argparse.Namespace) -> int:
 
     if a.duration is not None and not a.duration > 0:
         raise UsageError(f"--duration: must be > 0 s, got {a.duration:g}")
+    from firmware_py.status import Progress, StatusLine, progress_mode
+
     cfg = _load(a.config)
     names = CONTROLLER_NAMES if a.controller == "all" else (a.controller,)
     results = []
-    for name in names:
-        res = simulate(cfg, name, a.duration)
-        folder = write_run(res, a.out, cfg.sim.trace_every)
-        results.append((res, folder))
+    progress = Progress()
+    with StatusLine(progress, mode=progress_mode(quiet=a.quiet), period_s=0.5, prefix="omr sim: "):
+        for j, name in enumerate(names):
+            progress.start(0, f"{name} ({j + 1}/{len(names)})")
+            res = simulate(cfg, name, a.duration, progress=progress)
+            folder = write_run(res, a.out, cfg.sim.trace_every)
+            results.append((res, folder))
     if not a.no_figures:
         from tools import figures
 

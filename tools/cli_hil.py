@@ -33,6 +33,7 @@ def add_parsers(sub: Any) -> None:
     h.add_argument("--log-format", choices=("blf", "asc"), default="blf", help="CAN log format")
     h.add_argument("--port", type=int, default=None, help="socketcand hub port (default: a free one)")
     h.add_argument("--no-figures", action="store_true")
+    h.add_argument("--quiet", action="store_true", help="no status line (there is none when not on a terminal)")
 
     p = sub.add_parser("plant", help="the plant simulator alone, answering on the bus as the motor drivers")
     p.add_argument("--config", type=Path, required=True)
@@ -63,6 +64,7 @@ def _check_faults(path: Path | None) -> None:
 
 def cmd_hil(a: argparse.Namespace) -> int:
     from firmware_py.config import load_config
+    from firmware_py.status import progress_mode
     from hil.runner import HILOptions, run_hil
     from tools.cli import summary_table
 
@@ -71,7 +73,7 @@ def cmd_hil(a: argparse.Namespace) -> int:
     _check_faults(a.faults)
     o = HILOptions(controller=a.controller, bus=a.bus, channel=a.channel, protocol=a.protocol, clock=a.clock,
                    duration=a.duration, faults=a.faults, out=a.out, figures=not a.no_figures,
-                   log_format=a.log_format, port=a.port)
+                   log_format=a.log_format, port=a.port, status=progress_mode(quiet=a.quiet))
     m, rc = run_hil(cfg, o)
     folder = a.out / a.controller
     if o.figures:
@@ -102,8 +104,10 @@ def cmd_plant(a: argparse.Namespace) -> int:
     _duration(a.duration)
     cfg = load_config(a.config)
     _check_faults(a.faults)
+    from firmware_py.status import progress_mode
+
     return run_plant(cfg, a.bus, a.channel, a.protocol or cfg.motors.protocol, a.clock, a.duration, a.faults,
-                     a.log, a.port)
+                     a.log, a.port, status=progress_mode(quiet=a.quiet))
 
 
 HANDLERS: dict[str, Any] = {"hil": cmd_hil, "plant": cmd_plant}
