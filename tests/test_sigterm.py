@@ -1,4 +1,5 @@
-"""SIGTERM during a realtime HIL run (issue #4): an orderly stop, fast, with outputs and a zero-torque end.
+"""SIGTERM and SIGHUP during a realtime HIL run (issues 4, 8, 10): an orderly stop, fast, with outputs and a
+zero-torque end; SIGHUP (a dropped SSH session) ends exactly as SIGTERM does.
 
 ``python -m firmware_py hil --clock realtime --duration 30 --no-figures`` on the python-can virtual bus with
 the plant in the same process, SIGTERM once the loop runs. Expected (SYSTEM.md, firmware_py.safety,
@@ -8,7 +9,9 @@ hil.runner):
   1 s"; measured here ≈ 0.25 s);
 * exit code 1 — hil.runner returns 0 only for stop_reason "completed"; an interrupted run is not a success;
 * metrics.json is written, safety.stop_reason == "signal";
-* the CAN log ends with zero torque on every axis (safety.stop_cycles cycles of it), then IDLE per axis.
+* the CAN log ends with zero torque on every axis (safety.stop_cycles cycles of it), then IDLE per axis;
+* zero torque is on the bus within 2 control periods of the signal (issue 8), give or take a stall of the
+  process that the loop measured itself (its worst wake lateness, ``loop.jitter_us.max``).
 
 Config: config/hil-odrive-500hz.yaml. With the default paper config (1 kHz, 20 ms feedback timeout) the
 in-process realtime run trips the supervisor by itself (stale_feedback after a 38 ms stall, 2.3 s into the
@@ -79,7 +82,7 @@ def _wait_running(proc: subprocess.Popen[bytes], log: Path, t0: float, limit_s: 
     return False
 
 
-def _attempt(out: Path, config: Path) -> dict:
+def _attempt(out: Path, config: Path, sig: int = signal.SIGTERM) -> dict:
     proc, stdout, stderr = _start(out, config)
     t0 = time.monotonic()
     folder = out / "blf-dsc"
@@ -90,7 +93,8 @@ def _attempt(out: Path, config: Path) -> dict:
                 raise AssertionError(f"the HIL did not start within 25 s: {stderr.read_text()[-2000:]}")
             return {"signalled": False, "rc": proc.returncode, "folder": folder, "stderr": stderr.read_text()}
         t_sig = time.monotonic()
-        proc.send_signal(signal.SIGTERM)
+        t_sig_wall = time.time()  # the virtual bus stamps frames with time.time() when they are sent
+        proc.send_signal(sig)
         proc.wait(timeout=30.0)
         exit_s = time.monotonic() - t_sig
     finally:
@@ -98,7 +102,8 @@ def _attempt(out: Path, config: Path) -> dict:
             proc.kill()
             proc.wait()
     return {"signalled": True, "rc": proc.returncode, "exit_s": exit_s, "folder": folder,
-            "run_s": t_sig - t0, "stdout": stdout.read_text(), "stderr": stderr.read_text()}
+            "run_s": t_sig - t0, "t_sig_wall": t_sig_wall, "stdout": stdout.read_text(),
+            "stderr": stderr.read_text()}
 
 
 def _tripped_by_itself(r: dict) -> bool:
@@ -111,11 +116,12 @@ def _tripped_by_itself(r: dict) -> bool:
 
 
 @pytest.mark.slow
-def test_sigterm_stops_a_realtime_run_in_order(tmp_path) -> None:
+@pytest.mark.parametrize("sig", [signal.SIGTERM, signal.SIGHUP], ids=["SIGTERM", "SIGHUP"])
+def test_a_signal_stops_a_realtime_run_in_order(tmp_path, sig: signal.Signals) -> None:
     configs = [CONFIG, _tolerant_config(tmp_path / "tolerant.yaml")]
     tries = []
     for attempt, config in enumerate(configs):
-        r = _attempt(tmp_path / f"try{attempt}", config)
+        r = _attempt(tmp_path / f"try{attempt}", config, sig)
         cfg = load_config(config)
         tries.append({k: r.get(k) for k in ("signalled", "rc", "exit_s")} | {"config": config.name})
         p = r["folder"] / "metrics.json"
@@ -127,7 +133,7 @@ def test_sigterm_stops_a_realtime_run_in_order(tmp_path) -> None:
             pytest.fail(f"the run ended before the signal without a safety stop: {r}")
     else:
         pytest.fail(f"the realtime run stopped by itself (safety) twice before SIGTERM: {tries}")
-    print(f"\nSIGTERM → exit in {r['exit_s'] * 1e3:.0f} ms ({r['run_s']:.1f} s after the start; tries {tries})")
+    print(f"\n{sig.name} → exit in {r['exit_s'] * 1e3:.0f} ms ({r['run_s']:.1f} s after the start; tries {tries})")
 
     assert "Traceback" not in r["stderr"], r["stderr"][-2000:]
     assert r["exit_s"] <= EXIT_BOUND_S, f"exit {r['exit_s']:.3f} s after SIGTERM"
@@ -137,7 +143,7 @@ def test_sigterm_stops_a_realtime_run_in_order(tmp_path) -> None:
     m = json.loads((folder / "metrics.json").read_text())
     s = m["safety"]
     assert s["stop_reason"] == "signal" and s["state"] == "stopped", s
-    assert "SIGTERM" in s["stop_detail"], s
+    assert sig.name in s["stop_detail"], s
     Ts = cfg.sim.Ts  # 2 ms
     # the loop ran until the signal, not the 30 s: a few seconds at 500 Hz (periods lost to stalls are skipped)
     assert 0 < m["steps"] < round(30.0 / Ts) and m["steps"] * Ts <= r["run_s"] + 0.5, m["steps"]
@@ -148,7 +154,19 @@ def test_sigterm_stops_a_realtime_run_in_order(tmp_path) -> None:
     nodes = cfg.motors.drives().node_ids
     torque: dict[int, list[tuple[int, float]]] = {n: [] for n in nodes}
     states: dict[int, list[tuple[int, int]]] = {n: [] for n in nodes}
-    for k, msg in enumerate(can.LogReader(str(folder / "can.blf"))):
+    msgs = list(can.LogReader(str(folder / "can.blf")))
+    # zero torque on the bus within 2 periods of the signal: the first torque frame after which every torque
+    # frame is zero, against the signal's wall time (the bus's clock); a stall the loop measured is added
+    tq = [(msg.timestamp, od.decode_input_torque(msg.data)) for msg in msgs
+          if msg.arbitration_id & 0x1F == od.SET_INPUT_TORQUE and len(msg.data) == 8]
+    last_nonzero = max(i for i, (_, v) in enumerate(tq) if v != 0.0)
+    t_zero = tq[last_nonzero + 1][0]
+    stall = m["loop"]["jitter_us"]["max"] * 1e-6
+    latency = t_zero - r["t_sig_wall"]
+    print(f"zero torque {latency * 1e3:.1f} ms after {sig.name} (period {Ts * 1e3:g} ms, "
+          f"worst stall {stall * 1e3:.1f} ms)")
+    assert latency <= 2 * Ts + stall + 1e-3, (latency, Ts, stall)
+    for k, msg in enumerate(msgs):
         node, cmd = msg.arbitration_id >> 5, msg.arbitration_id & 0x1F
         if node not in torque or len(msg.data) != 8:
             continue
