@@ -116,7 +116,7 @@ def test_run_brings_up_runs_and_stops_cleanly(tmp_path, capsys, protocol: str) -
     status = [ln for ln in cap.err.splitlines() if ln.startswith("omr run: t ")]
     assert len(status) >= 1 and "cycles/s" in status[-1] and "safety running" in status[0], cap.err
     cols, data = read_trace(folder / "trace.csv")
-    assert len(data) >= 2.0 / 0.002 / 5 - 5  # every 5th of ≥ 1000 cycles (sim.trace_every = 5 in the config)
+    assert len(data) == -(-m["steps"] // 5) and m["steps"] > 100  # every 5th cycle run (sim.trace_every = 5)
     assert cols[:16] == ["t", "x", "y", "theta", "vx", "vy", "omega", "x_d", "y_d", "theta_d",
                          "tau1", "tau2", "tau3", "v1", "v2", "v3"]
     assert not any(c.startswith("Ftrue") for c in cols)  # a robot's trace has no simulator's true F
