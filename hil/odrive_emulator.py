@@ -46,6 +46,8 @@ _KNOWN_STATES = frozenset(int(s) for s in od.AxisState)
 _WATCHDOG_TIMER_EXPIRED = int(od.AxisError.WATCHDOG_TIMER_EXPIRED)
 _MOTOR_FAILED = int(od.AxisError.MOTOR_FAILED)
 _INVALID_STATE = int(od.AxisError.INVALID_STATE)
+#: the frames an axis sends (the DBC's "Sender: ODrive_Axis"), as data frames
+_AXIS_SENT = frozenset({od.HEARTBEAT, od.GET_ENCODER_ESTIMATES})
 _TAU = 2.0 * math.pi
 _F32 = struct.Struct("<f")  # the first signal of a frame, read however short the rest is
 _U32 = struct.Struct("<I")
@@ -191,6 +193,11 @@ class ODriveEmulator(MotorDriverEmulator):
         node, cmd = od.split_id(msg.arbitration_id)
         i = self._node_index.get(node)
         if i is None:
+            return False
+        if cmd in _AXIS_SENT and not msg.is_remote_frame:
+            # a frame the axis itself transmits (heartbeat, encoder estimates): a CAN controller does not
+            # receive its own frames, so it neither feeds the watchdog nor does anything else. On socketcan the
+            # kernel's broadcast manager loops this emulator's periodic heartbeats back to its own raw socket.
             return False
         if self.watchdog_feed_any_frame:
             self._last_feed[i] = now

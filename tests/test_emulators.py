@@ -453,3 +453,23 @@ def test_odrive_persistent_fault_comes_back_after_clear_errors(pair: tuple[can.B
     assert hb[1] == (0x100, 1)  # no heartbeat ever shows it cleared
     emu.handle(_cmd(1, od.SET_AXIS_STATE, od.encode_set_axis_state(8)), 0.002)
     assert emu.axis_state[1] == od.AxisState.IDLE
+
+
+def test_odrive_does_not_hear_its_own_frames(pair: tuple[can.BusABC, can.BusABC]) -> None:
+    """A drive's own heartbeat or encoder estimates coming back (the kernel's broadcast manager loops the
+    periodic heartbeats back to the plant's raw socket on vcan) must not feed its watchdog: an idle ODrive
+    with the watchdog enabled latches 0x800 whatever it sends itself (fw-v0.5.6: a CAN controller does not
+    receive its own frames)."""
+    bus, _ = pair
+    emu = ODriveEmulator(bus, FakePlant(), ODRIVE_WHEELS, encoder_rate_hz=0, heartbeat_rate_hz=0,
+                         watchdog_timeout_s=0.5)
+    emu.tick(0.0)
+    own = [od.message(n, od.HEARTBEAT, od.encode_heartbeat(0, 1)) for n in (0, 1, 2)]
+    own += [od.message(n, od.GET_ENCODER_ESTIMATES, od.encode_encoder_estimates(0.0, 0.0)) for n in (0, 1, 2)]
+    for k in range(1, 7):  # every 100 ms for 0.6 s
+        for m in own:
+            assert not emu.handle(m, 0.1 * k)
+        emu.tick(0.1 * k)
+    assert emu.axis_error == [0x800] * 3
+    rtr = can.Message(arbitration_id=0 << 5 | od.GET_ENCODER_ESTIMATES, is_extended_id=False, is_remote_frame=True)
+    assert emu.handle(rtr, 0.61)  # a request for estimates is the master's: it is answered (and feeds)

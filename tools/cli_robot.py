@@ -32,6 +32,7 @@ def add_parsers(sub: Any) -> None:
     r.add_argument("--duration", type=float, default=None, help="run length [s] (default: sim.horizon)")
     r.add_argument("--out", type=Path, default=Path("out/run"), help="output folder (default out/run)")
     r.add_argument("--quiet", action="store_true", help="no status line once per second")
+    _bus_arguments(r)
 
     p = sub.add_parser("probe", help="list the motor drives on the bus and compare them with the config")
     p.add_argument("--config", type=Path, default=None, help="expected drives and bus (default: embedded default)")
@@ -47,6 +48,22 @@ def add_parsers(sub: Any) -> None:
     s.add_argument("--seconds", type=float, required=True, help=f"how long [s] (at most {SPIN_MAX_S:g})")
     s.add_argument("--out", type=Path, default=Path("out/spin"), help="output folder (default out/spin)")
     s.add_argument("--quiet", action="store_true", help="no status line once per second")
+    _bus_arguments(s)
+
+
+def _bus_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--bus", default=None, help="python-can interface (default: config bus.interface)")
+    p.add_argument("--channel", default=None, help="bus channel, e.g. can0 or vcan0 (default: config bus.channel)")
+
+
+def _with_bus(cfg: Any, a: argparse.Namespace) -> Any:
+    """The config with ``--bus`` / ``--channel`` applied."""
+    bus = cfg.bus
+    if a.bus is not None:
+        bus = replace(bus, interface=a.bus)
+    if a.channel is not None:
+        bus = replace(bus, channel=a.channel)
+    return replace(cfg, bus=bus)
 
 
 def _positive(name: str, v: float, upper: float | None = None) -> None:
@@ -73,7 +90,7 @@ def cmd_run(a: argparse.Namespace) -> int:
 
     if a.duration is not None:
         _positive("--duration", a.duration)
-    cfg = load_config(a.config)
+    cfg = _with_bus(load_config(a.config), a)
     m, rc = run_robot(cfg, a.controller, a.duration, a.out, status="off" if a.quiet else "lines")
     _print_start_up(m, rc, a.out / a.controller)
     return rc
@@ -85,7 +102,7 @@ def cmd_spin(a: argparse.Namespace) -> int:
     from firmware_py.runtime import robot_config, run_robot
 
     _positive("--seconds", a.seconds, SPIN_MAX_S)
-    cfg = load_config(a.config)
+    cfg = _with_bus(load_config(a.config), a)
     if a.wheel not in (0, 1, 2):
         raise UsageError(f"--wheel: 0, 1 or 2 (the config's wheel order), got {a.wheel}")
     c = cfg.constraints
