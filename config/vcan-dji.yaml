@@ -52,6 +52,8 @@ estimator:
 
 safety:
   feedback_timeout_s: 0.25
+  lookahead_s: 0.0            # the look-ahead's finite-difference ẋ2 turns the estimate's jumps after the guest's
+                              # stalls into trips (measured: predicted |ω| 1.07·kc2, true 0.7); |x| ≥ 0.98·kc holds
   stop_cycles: 5
   startup_timeout_s: 5.0
 

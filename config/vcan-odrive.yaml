@@ -51,7 +51,9 @@ estimator:
   angle_sigma: 0.002          # realtime: a reading's age is known to the bus timestamp's accuracy
 
 safety:
-  feedback_timeout_s: 0.25    # the guest stalls a process for tens of ms (step p99 ≈ 10 ms at 100 Hz)
+  feedback_timeout_s: 0.25
+  lookahead_s: 0.0            # the look-ahead's finite-difference ẋ2 turns the estimate's jumps after the guest's
+                              # stalls into trips (measured: predicted |ω| 1.07·kc2, true 0.7); |x| ≥ 0.98·kc holds    # the guest stalls a process for tens of ms (step p99 ≈ 10 ms at 100 Hz)
   stop_cycles: 5
   startup_timeout_s: 5.0
 

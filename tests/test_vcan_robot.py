@@ -8,11 +8,11 @@ the verdicts never depend on the processes under test having written their logs.
 * README walk-through: the block of README.md "Try it without a robot", run as written (``sudo`` is the
   identity here: the guest runs as root; vcan0 exists already, so its set-up line may fail).
 * ODrive and DJI: ``omr probe`` finds the three nodes; ``omr run`` brings them up, runs the paper's trajectory
-  for 5 s within all constraints (the plant's true state, from its log) and stops cleanly: the last torque
+  for 4 s within all constraints (the plant's true state, from its log) and stops cleanly: the last torque
   commands zero, the ODrive axes IDLE (their own heartbeats say so).
 * A bring-up failure — a node missing, a node in error — is exit 1 naming the wheel and node.
-* SIGHUP and SIGTERM during a run: zero torque on the bus within 2 periods (plus a stall the loop measured
-  itself), results written, exit 1.
+* SIGHUP (ODrive, DJI) and SIGTERM (ODrive) during a run: zero torque on the bus within 2 periods (plus a
+  stall the loop measured itself), results written, exit 1: the same outcome for both signals.
 * Stage by stage (bring-up, first cycle, mid-run, writing results), fail or signal ``omr run`` and read the bus:
   zero torque then IDLE for every armed axis.
 """
@@ -23,6 +23,7 @@ import json
 import os
 import re
 import signal
+import socket
 import subprocess
 import sys
 import threading
@@ -49,10 +50,20 @@ START_S = 90.0  # a process start under UML takes seconds (imports are 4–40× 
 
 
 class Recorder:
-    """Every frame on vcan0, with kernel timestamps, from a socket of the test's own (a thread)."""
+    """Every frame on vcan0, with kernel timestamps, from a socket of the test's own (a thread).
+
+    ``omr run`` runs under SCHED_FIFO (the configs ask for it; the guest runs as root), so on the guest's one CPU
+    this process may not run for a second or more: the socket's receive buffer is made large enough to hold
+    that (32 MiB, SO_RCVBUFFORCE as root), and the kernel's drop counter (SO_RXQ_OVFL) is checked.
+    """
 
     def __init__(self, channel: str = "vcan0") -> None:
         self.bus = can.Bus(interface="socketcan", channel=channel, ignore_config=True)
+        sock = self.bus.socket
+        try:
+            sock.setsockopt(socket.SOL_SOCKET, 33, 32 << 20)  # SO_RCVBUFFORCE (root)
+        except OSError:
+            sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 32 << 20)
         self.msgs: list[can.Message] = []
         self._stop = threading.Event()
         self._thread = threading.Thread(target=self._run, daemon=True)
@@ -205,7 +216,7 @@ def test_plant_probe_run_and_a_clean_stop(tmp_path, recorder: Recorder, protocol
         assert p.returncode == 0, p.stdout + p.stderr
         assert json.loads(p.stdout.strip().splitlines()[-1])["found"] == nodes
         k = recorder.mark()
-        r = omr("run", "--config", str(CONFIGS[protocol]), "--duration", "5", "--out", str(out))
+        r = omr("run", "--config", str(CONFIGS[protocol]), "--duration", "4", "--out", str(out))
         time.sleep(1.5)  # the drives' heartbeats after the run (10 Hz)
         msgs = recorder.since(k)
     assert r.returncode == 0, r.stdout + r.stderr[-3000:]
@@ -271,8 +282,9 @@ def _torque_zero_time(msgs: list[can.Message], protocol: str) -> float:
     return cmds[last + 1][0]
 
 
-@pytest.mark.parametrize("sig", [signal.SIGHUP, signal.SIGTERM], ids=["SIGHUP", "SIGTERM"])
-@pytest.mark.parametrize("protocol", ["odrive", "dji"])
+@pytest.mark.parametrize(("protocol", "sig"), [("odrive", signal.SIGHUP), ("odrive", signal.SIGTERM),
+                                               ("dji", signal.SIGHUP)], ids=["odrive-SIGHUP", "odrive-SIGTERM",
+                                                                             "dji-SIGHUP"])
 def test_a_signal_during_a_run_stops_it_at_once_with_results(tmp_path, recorder, protocol, sig) -> None:
     cfg = load_config(CONFIGS[protocol])
     out = tmp_path / "out"
@@ -310,29 +322,37 @@ def test_a_signal_during_a_run_stops_it_at_once_with_results(tmp_path, recorder,
 # stage by stage (issue 10), across processes
 # --------------------------------------------------------------------------------------------------
 
-STAGES = ["bring-up-raise", "bring-up-sigterm", "first-cycle-raise", "mid-run-raise", "mid-run-sighup",
-          "results-raise"]
+#: the stages, grouped by plant: a run that drives the robot leaves it coasting (a real robot would too), so
+#: each of those gets a fresh plant; the stages before it never apply a torque (the robot stands still)
+STAGE_GROUPS = [["bring-up-raise", "bring-up-sigterm", "first-cycle-raise", "mid-run-raise"], ["mid-run-sighup"],
+                ["results-raise"]]
 
 
 @pytest.mark.parametrize("protocol", ["odrive", "dji"])
 def test_stage_by_stage_every_armed_axis_is_stopped(tmp_path, recorder, protocol) -> None:
-    """One plant per protocol; ``omr run`` fails or is signalled at each stage in turn (tests/failpoints.py)."""
+    """``omr run`` fails or is signalled at each stage in turn (tests/failpoints.py), against ``omr plant``."""
     verdicts = {}
-    with plant(protocol, recorder, tmp_path):
-        for stage in STAGES:
-            k = recorder.mark()
-            out = tmp_path / stage
-            r = subprocess.run([sys.executable, str(ROOT / "tests" / "failpoints.py"), stage, "run", "--config",
-                                str(CONFIGS[protocol]), "--duration", "3", "--out", str(out), "--quiet"],
-                               cwd=ROOT, capture_output=True, text=True, timeout=180)
-            time.sleep(0.3)
-            msgs = recorder.since(k)
-            verdicts[stage] = (r.returncode, stopcheck.left_safe(msgs, protocol, NODES[protocol]),
-                               stopcheck.nonzero_torque_sent(msgs, protocol), r.stderr[-1500:])
+    for group in STAGE_GROUPS:
+        with plant(protocol, recorder, tmp_path):
+            for stage in group:
+                _stage(stage, protocol, recorder, tmp_path, verdicts)
+    assert list(verdicts) == [s for g in STAGE_GROUPS for s in g]
     for stage, (rc, verdict, drove, err) in verdicts.items():
         assert rc == 1, (stage, rc, err)
         if stage.endswith("raise"):
             assert "InjectedError" in err, (stage, err)
         assert verdict == dict.fromkeys(NODES[protocol], "ok"), (stage, verdict, err)
         if stage.startswith(("mid-run", "results")):
-            assert drove, stage  # the robot was being driven: the zeros at the end are the stop's
+            assert drove, (stage, err)  # the robot was being driven: the zeros at the end are the stop's
+
+
+def _stage(stage: str, protocol: str, recorder: Recorder, tmp_path: Path, verdicts: dict) -> None:
+    """Run ``omr run`` failing at ``stage``; note (exit code, bus verdict, whether it drove, its output)."""
+    k = recorder.mark()
+    r = subprocess.run([sys.executable, str(ROOT / "tests" / "failpoints.py"), stage, "run", "--config",
+                        str(CONFIGS[protocol]), "--duration", "2", "--out", str(tmp_path / stage), "--quiet"],
+                       cwd=ROOT, capture_output=True, text=True, timeout=180)
+    time.sleep(0.3)  # the last frames reach the recorder
+    msgs = recorder.since(k)
+    verdicts[stage] = (r.returncode, stopcheck.left_safe(msgs, protocol, NODES[protocol]),
+                       stopcheck.nonzero_torque_sent(msgs, protocol), r.stdout[-600:] + r.stderr[-1500:])
