@@ -184,6 +184,10 @@ class MotorProtocol(ABC):
     #: a torque (current) command may move the motor whatever state the drive is in (no power stage to enable
     #: first): the stop sequence is owed from the first command sent
     commands_arm: ClassVar[bool] = True
+    #: The node ids (bus addresses) the protocol can address; config validation reads it from here.
+    node_ids: ClassVar[range] = range(0)
+    #: What the protocol calls a node id, for messages (``ESC id``…).
+    node_id_name: ClassVar[str] = "node id"
 
     def __init__(self, realtime_stamps: bool = True) -> None:
         self._wheels: tuple[WheelConfig, ...] = ()
@@ -205,8 +209,20 @@ class MotorProtocol(ABC):
         ids = [w.node_id for w in wheels]
         if len(set(ids)) != len(ids):
             raise ProtocolConfigError(f"{self.name}: node ids must be distinct, got {ids}")
+        for n in ids:
+            problem = self.node_id_problem(n)
+            if problem:
+                raise ProtocolConfigError(f"{self.name}: {problem}")
         self._configure(wheels)
         self._wheels = wheels
+
+    @classmethod
+    def node_id_problem(cls, node_id: int) -> str | None:
+        """Why ``node_id`` cannot be addressed by this protocol, or None if it can."""
+        r = cls.node_ids
+        if node_id in r:
+            return None
+        return f"{cls.node_id_name} {node_id} cannot be addressed ({cls.node_id_name}s are {r.start}..{r.stop - 1})"
 
     @abstractmethod
     def _configure(self, wheels: tuple[WheelConfig, ...]) -> None:
@@ -291,6 +307,15 @@ class MotorProtocol(ABC):
     def probe_frame(self, msg: can.Message) -> ProbeFrame | None:
         """What ``msg`` says about its node if it is a frame this protocol's drives send (any node id)."""
         return None
+    def decode_command(self, msg: can.Message, out_motor_Nm: list[float]) -> int:
+        """Read a torque command frame as the drives would (offline: ``omr replay`` of a CAN log).
+
+        Writes the commanded motor torque [N·m] of every configured wheel the frame carries into
+        ``out_motor_Nm`` (wheel order) and returns the bit mask of the wheels it wrote (bit i: wheel i; > 0), or a
+        negative ``REJECT_*`` code for a frame that is not one of this protocol's torque commands. Default: no
+        command decoding (REJECT_UNKNOWN_ID).
+        """
+        return REJECT_UNKNOWN_ID
 
     def can_filters(self) -> list[dict[str, int | bool]]:
         """python-can filter list matching exactly :meth:`feedback_ids` (standard frames)."""

@@ -14,6 +14,7 @@ from dataclasses import dataclass, field, fields, is_dataclass
 from pathlib import Path
 from typing import Any
 
+from drivers.bus import BUS_INTERFACES
 from drivers.registry import PROTOCOLS
 from firmware_py.model import RobotParams
 from firmware_py.reference import (  # the reference owns its parameters (re-exported here)
@@ -21,6 +22,7 @@ from firmware_py.reference import (  # the reference owns its parameters (re-exp
     LemniscateConfig,
     ReferenceConfig,
     SinusoidConfig,
+    WaypointsConfig,
     make_reference,
 )
 from firmware_py.safety import SafetyConfig, safety_problems
@@ -34,6 +36,7 @@ __all__ = [
     "LemniscateConfig",
     "ReferenceConfig",
     "SinusoidConfig",
+    "WaypointsConfig",
     "feasibility_problems",
     "load_config",
     "parse_config",
@@ -167,8 +170,15 @@ class SimConfig:
 
 
 def _check_drives(name: str, node_ids: tuple[int, ...], direction: tuple[int, ...]) -> None:
+    from drivers.protocol import protocol_class  # the protocol module owns the range of its node ids
+
     if len(node_ids) != 3 or len(set(node_ids)) != 3:
         raise ValueError(f"motors.{name}.node_ids: expected 3 distinct node ids, got {list(node_ids)}")
+    proto = protocol_class(name)
+    for i, n in enumerate(node_ids):
+        problem = proto.node_id_problem(n)
+        if problem:
+            raise ValueError(f"motors.{name}.node_ids[{i}]: {problem}")
     if len(direction) != 3 or any(d not in (1, -1) for d in direction):
         raise ValueError(f"motors.{name}.direction: expected three values of +1 or −1, got {list(direction)}")
 
@@ -201,6 +211,11 @@ class DJIDrivesConfig:
         _check_drives("dji", self.node_ids, self.direction)
 
 
+#: the default plausibility limit on a reported wheel speed, as a multiple of the fastest wheel speed the
+#: velocity bounds allow (see :func:`wheel_speed_limit`)
+WHEEL_SPEED_HEADROOM = 10.0
+
+
 @dataclass(frozen=True)
 class MotorsConfig:
     """The wheel drives on the CAN bus; ``protocol`` names which sub-section is used."""
@@ -208,6 +223,10 @@ class MotorsConfig:
     protocol: str = param("odrive", "motor-driver protocol", choices=tuple(PROTOCOLS))
     odrive: ODriveDrivesConfig = section(ODriveDrivesConfig)
     dji: DJIDrivesConfig = section(DJIDrivesConfig)
+    max_wheel_speed: float | None = param(
+        None, "plausibility limit: feedback reporting a faster wheel is rejected (value out of range) and counted; "
+        "null: 10 × the fastest wheel speed the velocity bounds allow, 10 (√(kc2[0]² + kc2[1]²) + L kc2[2]) / r",
+        "rad/s", gt=0)
 
     def drives(self) -> ODriveDrivesConfig | DJIDrivesConfig:
         """The sub-section of the selected protocol."""
@@ -218,10 +237,14 @@ class MotorsConfig:
 class BusConfig:
     """The CAN bus (python-can interface)."""
 
-    interface: str = param("virtual", "python-can interface", choices=("virtual", "socketcan", "socketcand"))
-    channel: str = param("vcan0", "interface channel (can0 on the robot; vcan0 or a virtual bus name in HIL)")
-    bitrate: int = param(1_000_000, "nominal bit rate (bus-load figures; the kernel sets the real one)", "bit/s",
-                         gt=0)
+    interface: str = param("virtual", "python-can interface (any of python-can's names: socketcan on the robot, "
+                           "virtual/socketcand in HIL, pcan, slcan, kvaser, gs_usb…), or from-can-config: interface, "
+                           "channel and bitrate from python-can's own configuration (~/can.conf, CAN_INTERFACE, "
+                           "CAN_CHANNEL)", choices=BUS_INTERFACES)
+    channel: str = param("vcan0", "interface channel (can0 on the robot; vcan0 or a virtual bus name in HIL; "
+                         "PCAN_USBBUS1 for pcan, /dev/ttyACM0 for slcan…)")
+    bitrate: int = param(1_000_000, "bit rate: set on the adapter by interfaces that own it (pcan, kvaser, slcan…); "
+                         "socketcan: the link's (ip link), used for bus-load figures", "bit/s", gt=0)
     host: str = param("127.0.0.1", "socketcand hub address (loopback only)")
     port: int = param(29536, "socketcand hub TCP port (0: pick a free one)", "", ge=0, le=65535)
 
@@ -269,6 +292,14 @@ class HILConfig:
 
 
 @dataclass(frozen=True)
+class LimitsConfig:
+    """What a run may ask of the machine (checked by check-config and before every run allocates)."""
+
+    memory_mb: int = param(4096, "largest memory a run may plan to use (estimate: firmware_py.resources); the "
+                           "machine's available memory is checked as well", "MiB", ge=16)
+
+
+@dataclass(frozen=True)
 class Config:
     """Root of the configuration file."""
 
@@ -286,6 +317,7 @@ class Config:
     estimator: EstimatorConfig = section(EstimatorConfig)
     hil: HILConfig = section(HILConfig)
     safety: SafetyConfig = section(SafetyConfig)
+    limits: LimitsConfig = section(LimitsConfig)
     source: str = field(default="<defaults>", metadata={"doc": "where the config came from", "internal": True})
 
 
@@ -297,6 +329,7 @@ def _feasibility(cfg: Config) -> list[str]:
     ref = make_reference(cfg.reference)
     A0, A1 = ref.bounds()
     c, d = cfg.constraints, cfg.dsc
+    problems += ref.problems(c.kc1, c.kc2)  # a reference's own per-point checks (waypoint file lines)
     for i, ax in enumerate(("x", "y", "theta")):
         if c.kc1[i] <= A0[i]:
             problems.append(
@@ -366,6 +399,22 @@ def warnings_for(cfg: Config) -> list[str]:
     return out
 
 
+def wheel_speed_limit(cfg: Config) -> float:
+    """Plausibility limit on a reported wheel speed [rad/s]: ``motors.max_wheel_speed``, or by default
+    :data:`WHEEL_SPEED_HEADROOM` × the fastest wheel speed the velocity bounds allow.
+
+    A wheel's speed is (−sin(θ+aᵢ) vx + cos(θ+aᵢ) vy + L ω) / r (CONTROL.md §1), at most
+    (√(vx² + vy²) + L |ω|) / r; with |vx|, |vy|, |ω| < kc2 that is (√(kc2[0]² + kc2[1]²) + L kc2[2]) / r
+    (4.65 rad/s for the defaults). Ten times that leaves room for a slipping or lifted wheel (the safety
+    supervisor stops the robot long before) and still rejects what no drive can report (2e39 rad/s).
+    """
+    if cfg.motors.max_wheel_speed is not None:
+        return cfg.motors.max_wheel_speed
+    kc2 = cfg.constraints.kc2
+    r, L = cfg.robot.r, cfg.robot.L
+    return WHEEL_SPEED_HEADROOM * (math.hypot(kc2[0], kc2[1]) + L * kc2[2]) / r
+
+
 def feasibility_problems(cfg: Config) -> list[str]:
     """Public name of the CONTROL.md §3 checks."""
     return _feasibility(cfg)
@@ -376,12 +425,27 @@ def parse_config(data: Any, source: str = "<mapping>") -> Config:
     problems: list[str] = []
     cfg = parse_section(Config, data, "", problems)
     if problems or cfg is None:
-        raise ConfigError(problems or ["the top level: invalid configuration"])
+        raise ConfigError(problems or ["the top level: invalid configuration"], source=source)
     cfg = _replace_source(cfg, source)
+    cfg = _resolve_files(cfg, source)
     problems = _feasibility(cfg)
     if problems:
-        raise ConfigError(problems)
+        raise ConfigError(problems, source=source)
     return cfg
+
+
+def _resolve_files(cfg: Config, source: str) -> Config:
+    """Files named in the config, relative to the config file's folder (absolute afterwards)."""
+    from dataclasses import replace
+
+    wp = cfg.reference.waypoints
+    if not wp.file:
+        return cfg
+    src = Path(source)
+    base = src.parent if src.is_file() else Path.cwd()
+    f = Path(wp.file).expanduser()
+    f = f if f.is_absolute() else (base / f).resolve()
+    return replace(cfg, reference=replace(cfg.reference, waypoints=replace(wp, file=str(f))))
 
 
 def _replace_source(cfg: Config, source: str) -> Config:
@@ -391,7 +455,7 @@ def _replace_source(cfg: Config, source: str) -> Config:
 
 
 def load_config(path: str | Path | None = None) -> Config:
-    """Load and validate a YAML config file (``None``: the embedded paper scenario)."""
+    """Load and validate a YAML config file (``None``: the embedded default, :func:`default_config_path`)."""
     if path is None:
         path = default_config_path()
     path = Path(path)
@@ -399,13 +463,29 @@ def load_config(path: str | Path | None = None) -> Config:
     return parse_config(data, source=str(path))
 
 
-def default_config_path() -> Path:
-    """The embedded default: the paper scenario (config/paper.yaml beside the package, or packaged)."""
+#: the file under config/ that is the embedded default (``omr sim`` without --config)
+DEFAULT_CONFIG_NAME = "paper.yaml"
+
+
+def shipped_config(name: str) -> Path:
+    """A file shipped under ``config/`` (e.g. ``paper.yaml``, ``faults/bus-silence.yaml``).
+
+    One lookup for every layout: an installed wheel carries ``config/`` as ``firmware_py/configs/`` (the package
+    ``firmware_py.configs``, pyproject.toml); a source checkout or an editable install has ``config/`` beside
+    the packages.
+    """
     here = Path(__file__).resolve().parent
-    for cand in (here.parent / "config" / "paper.yaml", here / "data" / "paper.yaml"):
+    candidates = [here / "configs" / name, here.parent / "config" / name]
+    for cand in candidates:
         if cand.is_file():
             return cand
-    raise ConfigError(["config/paper.yaml not found: pass --config FILE"])
+    raise ConfigError([f"config/{name} not found in this installation ({', '.join(map(str, candidates))}): "
+                       "pass --config FILE"])
+
+
+def default_config_path() -> Path:
+    """The embedded default (``DEFAULT_CONFIG_NAME`` under config/, in a checkout or in the installed wheel)."""
+    return shipped_config(DEFAULT_CONFIG_NAME)
 
 
 def to_dict(obj: Any) -> Any:

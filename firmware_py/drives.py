@@ -11,15 +11,17 @@ import can
 from drivers.motor_group import MotorGroup
 from drivers.protocol import MotorProtocol, get_protocol
 from drivers.wheel import WheelConfig
-from firmware_py.config import Config
+from firmware_py.config import Config, wheel_speed_limit
 
 
 def wheel_configs(cfg: Config) -> list[WheelConfig]:
-    """The three drives of the selected protocol's ``motors.<protocol>`` section, in wheel order."""
+    """The three drives of the selected protocol's ``motors.<protocol>`` section, in wheel order (shared by the
+    robot side and the plant's emulators)."""
     d = cfg.motors.drives()
+    vmax = wheel_speed_limit(cfg)  # feedback plausibility (REJECT_VALUE beyond it)
     return [
         WheelConfig(node_id=nid, gear_ratio=d.gear_ratio[i], direction=d.direction[i],
-                    torque_constant=d.torque_constant[i])
+                    torque_constant=d.torque_constant[i], max_speed=vmax)
         for i, nid in enumerate(d.node_ids)
     ]
 

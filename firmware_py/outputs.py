@@ -15,7 +15,7 @@ import numpy as np
 
 from drivers.bringup import BringUpResult
 from drivers.motor_group import MotorGroup
-from drivers.protocol import frame_bits
+from drivers.protocol import REJECT_REASONS, frame_bits
 from firmware_py.config import Config
 from firmware_py.controllers import SIGNALS
 from firmware_py.controllers.base import N_SIGNALS
@@ -78,6 +78,7 @@ def loop_metrics(
     bits = frame_bits(8)
     m["can"] = {
         "tx": group.tx, "rx": group.rx, "dropped": group.dropped, "rejected": group.rejected,
+        "rejected_by_reason": {REJECT_REASONS[k]: n for k, n in enumerate(group.reject_counts) if k and n},
         "bus_load": (group.tx + group.rx) * bits / (cfg.bus.bitrate * dur),
         "protocol": cfg.motors.protocol, "interface": cfg.bus.interface,
         "kernel_filters": group.kernel_filters,

@@ -67,6 +67,17 @@ class LemniscateConfig:
             raise ValueError(f"reference.lemniscate.center: expected a list of 2 numbers, got {len(self.center)}")
 
 
+@dataclass(frozen=True)
+class WaypointsConfig:
+    """Waypoints from a CSV file (t, x, y, θ per line), interpolated; firmware_py/waypoints.py."""
+
+    file: str = param("", "CSV of t [s], x [m], y [m], theta [rad], one waypoint per line (header optional); a "
+                      "relative path is relative to the config file")
+    interpolation: str = param("pchip", "pchip: C1 shape-preserving cubic (Fritsch–Carlson), ẋ1d continuous, zero "
+                               "at both ends; linear: ẋ1d = the segment's slope (steps at the waypoints)",
+                               choices=("pchip", "linear"))
+
+
 # ---------------------------------------------------------------------------------------------------
 # Trajectories
 # ---------------------------------------------------------------------------------------------------
@@ -82,6 +93,11 @@ class Reference(ABC):
     @abstractmethod
     def bounds(self) -> tuple[Triple, Triple]:
         """Return (A0, A1): bounds on |x1d| and |ẋ1d| over all t."""
+
+    def problems(self, kc1: Triple, kc2: Triple) -> list[str]:
+        """Where this reference breaks |x1d| < kc1, |ẋ1d| < kc2 in terms a user can fix (default: the bounds
+        check of the config covers it)."""
+        return []
 
     def evaluate_into(self, t: float, x1d: np.ndarray, x1d_dot: np.ndarray) -> None:
         """Write x1d(t), ẋ1d(t) into preallocated arrays."""
@@ -166,8 +182,27 @@ class Lemniscate(Reference, _Heading):
         return (abs(self.cx) + a, abs(self.cy) + 0.5 * a, self.ha), (a * w, a * w, self.ha * self.hw)
 
 
+class Waypoints(Reference):
+    """Through the waypoints of a CSV file (t, x, y, θ), PCHIP or linear (firmware_py/waypoints.py)."""
+
+    def __init__(self, c: WaypointsConfig) -> None:
+        from firmware_py.waypoints import WaypointPath
+
+        self.path = WaypointPath(c.file, c.interpolation)
+
+    def evaluate(self, t: float) -> tuple[Triple, Triple]:
+        return self.path.evaluate(t)
+
+    def bounds(self) -> tuple[Triple, Triple]:
+        return self.path.bounds()
+
+    def problems(self, kc1: Triple, kc2: Triple) -> list[str]:
+        return self.path.problems(kc1, kc2)
+
+
 #: name → class; adding a trajectory is one class and one line.
-REFERENCES: dict[str, type[Reference]] = {"sinusoid": Sinusoid, "circle": Circle, "lemniscate": Lemniscate}
+REFERENCES: dict[str, type[Reference]] = {"sinusoid": Sinusoid, "circle": Circle, "lemniscate": Lemniscate,
+                                          "waypoints": Waypoints}
 
 
 @dataclass(frozen=True)
@@ -178,6 +213,11 @@ class ReferenceConfig:
     sinusoid: SinusoidConfig = section(SinusoidConfig)
     circle: CircleConfig = section(CircleConfig)
     lemniscate: LemniscateConfig = section(LemniscateConfig)
+    waypoints: WaypointsConfig = section(WaypointsConfig)
+
+    def __post_init__(self) -> None:
+        if self.kind == "waypoints" and not self.waypoints.file:
+            raise ValueError("reference.waypoints.file: required when reference.kind is waypoints")
 
 
 def make_reference(c: ReferenceConfig) -> Reference:

@@ -34,8 +34,8 @@ import can
 
 from drivers.bringup import BringUp, BringUpResult, LockstepWait, RealtimeWait, StartupError, Wait
 from drivers.bus import open_bus
-from drivers.canlog import CanLog
 from drivers.motor_group import MotorGroup
+from firmware_py.buslog import BusLog
 from firmware_py.config import Config
 from firmware_py.controllers import Controller, make_controller
 from firmware_py.drives import make_motor_group
@@ -43,6 +43,7 @@ from firmware_py.estimator import StateEstimator, WheelStateEstimator
 from firmware_py.loop import ControlLoop, LoopResult
 from firmware_py.metrics import write_metrics, write_trace
 from firmware_py.outputs import robot_outputs
+from firmware_py.results import clear_outputs
 from firmware_py.safety import SafetySupervisor, install_signal_handlers
 from firmware_py.status import LoopStatus, StatusLine
 from firmware_py.timing import realtime_setup, realtime_teardown
@@ -259,7 +260,7 @@ def bus_options(cfg: Config) -> dict[str, Any]:
 
 def open_robot_bus(cfg: Config) -> can.BusABC:
     """The robot's bus, from the ``bus:`` section (:class:`drivers.bus.BusOpenError` says what to fix)."""
-    return open_bus(cfg.bus.interface, cfg.bus.channel, **bus_options(cfg))
+    return open_bus(cfg.bus.interface, cfg.bus.channel, cfg.bus.bitrate, **bus_options(cfg))
 
 
 def robot_config(cfg: Config) -> Config:
@@ -277,10 +278,12 @@ def run_robot(
     report: Callable[[str], None] | None = None,
 ) -> tuple[dict[str, Any], int]:
     """``omr run`` (and ``omr spin``): the runtime on the robot's bus; writes ``out/<controller>/``
-    metrics.json, trace.csv and the CAN log can.blf; returns (metrics, exit code).
+    metrics.json, trace.csv and the CAN log can.blf (each complete or absent, firmware_py.results); returns
+    (metrics, exit code).
 
-    Exit code 0: the run completed; 1: a safety stop or a signal ended it. Raises :class:`StartupError` when
-    the drives cannot be brought up (exit 1), :class:`drivers.bus.BusOpenError` when the bus cannot be opened.
+    Exit code 0: the run completed (and its CAN log is complete); 1: a safety stop or a signal ended it.
+    Raises :class:`StartupError` when the drives cannot be brought up (exit 1),
+    :class:`drivers.bus.BusOpenError` when the bus cannot be opened.
     ``status``: the one-line-per-second status (``lines``, ``tty`` or ``off``); ``report``: where the start-up
     lines go (real-time measures), default stderr.
     """
@@ -293,7 +296,8 @@ def run_robot(
         name = runtime.controller.name
         folder = out / name
         folder.mkdir(parents=True, exist_ok=True)
-        can_log = stack.enter_context(CanLog(cfg.bus.interface, cfg.bus.channel, folder / "can.blf",
+        log_path = folder / "can.blf"
+        can_log = stack.enter_context(BusLog(cfg.bus.interface, cfg.bus.channel, log_path, cfg.bus.bitrate,
                                              **bus_options(cfg)))
         with runtime.session():
             for line in runtime.realtime_report:
@@ -304,11 +308,12 @@ def run_robot(
                                  mode=status, prefix=f"omr {'run' if name != 'spin' else 'spin'}: ")
             with monitor:
                 rr = runtime.run(duration)
-            time.sleep(0.05)  # let the listener take the last frames
-            can_log.stop()
+            log_error = can_log.stop()
             metrics, columns, table = robot_outputs(cfg, name, rr.loop, runtime.group, rr.wall_s, runtime.safety,
                                                     rr.bring_up)
             metrics["realtime"] = list(rr.realtime_report)
+            metrics["can"]["log_error"] = log_error  # None: the CAN log is complete
+            clear_outputs(folder, keep=[log_path] if log_error is None else [])  # no earlier run's files beside
             write_metrics(folder / "metrics.json", metrics)
             write_trace(folder / "trace.csv", columns, table)
-    return metrics, (0 if runtime.safety.stop_reason == "completed" else 1)
+    return metrics, (0 if runtime.safety.stop_reason == "completed" and log_error is None else 1)

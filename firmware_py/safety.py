@@ -571,8 +571,10 @@ def install_signal_handlers(
     old handlers. SIGHUP is what a dropped SSH session sends: it ends in the same safe stop as SIGTERM.
 
     The handler only stores the request; the loop's next :meth:`SafetySupervisor.check` begins the stop
-    (zero torque, then the loop ends, the bus is shut down and telemetry written). Call from the main
-    thread (Python's rule for ``signal.signal``; ValueError otherwise).
+    (zero torque, then the loop ends, the bus is shut down and telemetry written). A signal the process was
+    started with ignored stays ignored (``nohup omr run``: the user asked to outlive the session; ``omr run &``
+    in a script: SIGINT ignored), as the rest of ``omr`` does. Call from the main thread (Python's rule for
+    ``signal.signal``; ValueError otherwise).
     """
     names = {int(s): signal.Signals(s).name for s in signals}
     previous: list[tuple[int, Any]] = []
@@ -582,6 +584,8 @@ def install_signal_handlers(
 
     try:
         for s in signals:
+            if signal.getsignal(s) is signal.SIG_IGN:
+                continue
             previous.append((s, signal.signal(s, handler)))
     except BaseException:
         for s, old in reversed(previous):

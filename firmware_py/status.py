@@ -63,6 +63,7 @@ class StatusLine:
         self._shown = False
 
     def start(self) -> StatusLine:
+        self._stop.clear()
         if self.mode != "off" and self._thread is None:
             self._thread = threading.Thread(target=self._run, name="status", daemon=True)
             self._thread.start()

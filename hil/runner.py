@@ -9,8 +9,9 @@ supervisor, stop sequence, signals); where the plant runs depends on the bus (:d
   (``omr plant``), as controller and robot would face each other over a real bus;
 * ``socketcan`` — the kernel's CAN (``vcan0``); the plant as its own process.
 
-A third bus on the same channel listens to everything for the CAN log (python-can's BLF/ASC writers). The
-figures are the CLI's to draw (this module imports nothing of ``tools``).
+A third bus on the same channel listens to everything for the CAN log (firmware_py/buslog.py: python-can's
+writers, the format by suffix, streamed under the partial name and renamed when complete). The figures are the
+CLI's to draw (this module imports nothing of ``tools``).
 """
 
 from __future__ import annotations
@@ -20,7 +21,6 @@ import signal
 import subprocess
 import sys
 import threading
-import time
 import uuid
 from dataclasses import dataclass, replace
 from pathlib import Path
@@ -31,12 +31,13 @@ import yaml
 
 from drivers.bringup import RealtimeWait, Wait
 from drivers.bus import open_bus
-from drivers.canlog import CanLog
+from firmware_py.buslog import BusLog
 from firmware_py.config import Config, to_dict
 from firmware_py.loop import TELEMETRY_COLUMNS, LoopResult
 from firmware_py.metrics import TRACE_COLUMNS, write_metrics, write_trace
 from firmware_py.outputs import estimate, loop_metrics
 from firmware_py.outputs import signal as loop_signal
+from firmware_py.results import atomic_open, clear_outputs
 from firmware_py.runtime import RunResult, Runtime
 from firmware_py.status import LoopStatus, StatusLine
 from hil.buses import IN_PROCESS
@@ -120,8 +121,9 @@ def run_hil(cfg: Config, o: HILOptions) -> tuple[dict[str, Any], int]:
         bus_kw: dict[str, Any] = {"host": "127.0.0.1", "port": port} if cfg.bus.interface == "socketcand" else {}
         if in_process and lockstep:
             bus_kw["preserve_timestamps"] = True  # frames carry the simulated time (the emulator stamps it)
-        robot_bus = stack.enter_context(open_bus(cfg.bus.interface, channel, **bus_kw))
-        can_log = stack.enter_context(CanLog(cfg.bus.interface, channel, out / f"can.{o.log_format}", **bus_kw))
+        robot_bus = stack.enter_context(open_bus(cfg.bus.interface, channel, cfg.bus.bitrate, **bus_kw))
+        log_path = out / f"can.{o.log_format}"
+        can_log = stack.enter_context(BusLog(cfg.bus.interface, channel, log_path, cfg.bus.bitrate, **bus_kw))
 
         plant: PlantSimulator | None = None
         proc: subprocess.Popen[bytes] | None = None
@@ -135,7 +137,8 @@ def run_hil(cfg: Config, o: HILOptions) -> tuple[dict[str, Any], int]:
                 faults.attach(plant)
         else:
             cfg_path = out / "config.yaml"
-            cfg_path.write_text(yaml.safe_dump(to_dict(cfg), sort_keys=False))
+            with atomic_open(cfg_path) as fh:
+                fh.write(yaml.safe_dump(to_dict(cfg), sort_keys=False))
             cmd = _plant_command(cfg_path, cfg, o, plant_log, duration, port)
             proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=open(out / "plant.stderr", "wb"))
             stack.callback(_end_process, proc)
@@ -179,16 +182,19 @@ def run_hil(cfg: Config, o: HILOptions) -> tuple[dict[str, Any], int]:
                     plant_thread.join(timeout=2.0)
                 if proc is not None:
                     _end_process(proc)
-            time.sleep(0.1)  # let the listener take the last frames
-            can_log.stop()
+            log_error = can_log.stop()
             true_hist = _true_history(plant, plant_log if proc is not None else None)
             metrics, table = _outputs(cfg, o, runtime, rr, true_hist)
             if faults is not None:
                 metrics["faults"] = faults.summary()
+            metrics["can"]["log_error"] = log_error  # None: the CAN log is complete
+            ours = ([log_path] if log_error is None else []) + (
+                [cfg_path, plant_log, out / "plant.stderr"] if proc is not None else [])
+            clear_outputs(out, keep=ours)  # an earlier run's files never sit beside this run's
             write_metrics(out / "metrics.json", metrics)
             write_trace(out / "trace.csv", TRACE_COLUMNS + EXTRA_COLUMNS + EST_COLUMNS, table)
-    # 0: the run completed; 1: a safety stop (or SIGINT/SIGTERM/SIGHUP) ended it early
-    return metrics, (0 if runtime.safety.stop_reason == "completed" else 1)
+    # 0: the run completed; 1: a safety stop (or SIGINT/SIGTERM/SIGHUP) ended it early, or the CAN log is incomplete
+    return metrics, (0 if runtime.safety.stop_reason == "completed" and log_error is None else 1)
 
 
 EST_COLUMNS = ("est_x", "est_y", "est_theta", "est_vx", "est_vy", "est_omega")

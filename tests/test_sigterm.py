@@ -39,6 +39,7 @@ import yaml
 
 from drivers import odrive as od
 from firmware_py.config import load_config
+from firmware_py.results import partial_path
 
 ROOT = Path(__file__).resolve().parents[1]
 CONFIG = ROOT / "config" / "hil-odrive-500hz.yaml"
@@ -59,13 +60,20 @@ def _tolerant_config(path: Path) -> Path:
     return path
 
 
+def as_from_a_terminal() -> None:
+    """In the child: the dispositions of a command started from a terminal (the runner may be in the background,
+    where SIGINT is ignored; omr keeps an ignored signal ignored)."""
+    for s_ in (signal.SIGINT, signal.SIGTERM, signal.SIGHUP):
+        signal.signal(s_, signal.SIG_DFL)
+
+
 def _start(out: Path, config: Path) -> tuple[subprocess.Popen[bytes], Path, Path]:
     out.mkdir(parents=True, exist_ok=True)
     stdout, stderr = out / "stdout.txt", out / "stderr.txt"
     cmd = [sys.executable, "-m", "firmware_py", "hil", "--config", str(config), "--bus", "virtual",
            "--clock", "realtime", "--duration", "30", "--out", str(out), "--no-figures"]
     with stdout.open("wb") as so, stderr.open("wb") as se:
-        proc = subprocess.Popen(cmd, cwd=ROOT, stdout=so, stderr=se)
+        proc = subprocess.Popen(cmd, cwd=ROOT, stdout=so, stderr=se, preexec_fn=as_from_a_terminal)
     return proc, stdout, stderr
 
 
@@ -87,7 +95,8 @@ def _attempt(out: Path, config: Path, sig: int = signal.SIGTERM) -> dict:
     t0 = time.monotonic()
     folder = out / "blf-dsc"
     try:
-        running = _wait_running(proc, folder / "can.blf", t0)
+        # the log is streamed under its partial name and renamed when closed (firmware_py.results)
+        running = _wait_running(proc, partial_path(folder / "can.blf"), t0)
         if not running:
             if proc.poll() is None:
                 raise AssertionError(f"the HIL did not start within 25 s: {stderr.read_text()[-2000:]}")

@@ -157,9 +157,23 @@ EXPECTED = {
 }
 
 
+@pytest.fixture
+def signals_as_from_a_terminal():
+    """The dispositions a command started from a terminal has (the test runner may run in the background, where
+    SIGINT is ignored, and the runtime respects an ignored signal); a stray signal cannot end the runner."""
+    saved = {s: signal.getsignal(s) for s in (signal.SIGINT, signal.SIGTERM, signal.SIGHUP)}
+    signal.signal(signal.SIGINT, signal.default_int_handler)
+    for s in (signal.SIGTERM, signal.SIGHUP):
+        signal.signal(s, lambda *_: None)
+    yield
+    for s, h in saved.items():
+        signal.signal(s, h)
+
+
 @pytest.mark.parametrize("protocol", ["odrive", "dji"])
 @pytest.mark.parametrize("stage", list(STAGES))
-def test_every_armed_axis_ends_at_zero_torque_then_idle(tmp_path, monkeypatch, protocol: str, stage: str) -> None:
+def test_every_armed_axis_ends_at_zero_torque_then_idle(tmp_path, monkeypatch, signals_as_from_a_terminal,
+                                                        protocol: str, stage: str) -> None:
     STAGES[stage](monkeypatch)
     result, out = _run(tmp_path, protocol)
     want = EXPECTED[stage]
@@ -205,3 +219,34 @@ def test_the_check_can_fail() -> None:
     assert "no Set_Axis_State IDLE" in stopcheck.odrive_axes_left_safe([armed, t(0.5), t(0.0)], [0])[0]
     assert stopcheck.odrive_axes_left_safe([armed, t(0.5), t(0.0), idle], [0]) == {0: "ok"}
     assert stopcheck.odrive_axes_left_safe([t(0.5)], [0]) == {}  # never armed: nothing owed
+
+
+def test_signal_handlers_cover_sighup_and_keep_an_ignored_signal_ignored() -> None:
+    """SIGHUP (a dropped SSH session) requests the same safe stop as SIGTERM; a signal the process was started
+    with ignored (``nohup omr run``) stays ignored, as everywhere in omr."""
+    from firmware_py.runtime import STOP_SIGNALS
+    from firmware_py.safety import SafetySupervisor, install_signal_handlers
+
+    cfg = load_config()
+    c = cfg.constraints
+    sup = SafetySupervisor(cfg.safety, c.kc1, c.kc2, c.tau_min, c.tau_max)
+    assert signal.SIGHUP in STOP_SIGNALS
+    saved = {s: signal.getsignal(s) for s in STOP_SIGNALS}
+    try:
+        signal.signal(signal.SIGINT, signal.default_int_handler)
+        signal.signal(signal.SIGTERM, lambda *_: None)
+        signal.signal(signal.SIGHUP, signal.SIG_IGN)
+        restore = install_signal_handlers(sup, STOP_SIGNALS)
+        assert signal.getsignal(signal.SIGHUP) is signal.SIG_IGN
+        os.kill(os.getpid(), signal.SIGTERM)
+        assert sup.stop_requested and sup.request_text == "SIGTERM"
+        restore()
+        signal.signal(signal.SIGHUP, lambda *_: None)
+        sup2 = SafetySupervisor(cfg.safety, c.kc1, c.kc2, c.tau_min, c.tau_max)
+        restore = install_signal_handlers(sup2, STOP_SIGNALS)
+        os.kill(os.getpid(), signal.SIGHUP)
+        assert sup2.request_text == "SIGHUP"
+        restore()
+    finally:
+        for s, h in saved.items():
+            signal.signal(s, h)

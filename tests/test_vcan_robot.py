@@ -147,6 +147,13 @@ def plant(protocol: str, rec: Recorder, tmp: Path, faults: dict | None = None) -
     assert proc.returncode == 0, err.read_text()[-2000:]
 
 
+def as_from_a_terminal() -> None:
+    """In the child: the dispositions of a command started from a terminal (the runner may be in the background,
+    where SIGINT is ignored; omr keeps an ignored signal ignored)."""
+    for s_ in (signal.SIGINT, signal.SIGTERM, signal.SIGHUP):
+        signal.signal(s_, signal.SIG_DFL)
+
+
 def omr(*args: str, timeout: float = 120.0, env: dict | None = None) -> subprocess.CompletedProcess[str]:
     return subprocess.run([*OMR, *args], cwd=ROOT, capture_output=True, text=True, timeout=timeout,
                           env={**os.environ, **(env or {})})
@@ -293,7 +300,8 @@ def test_a_signal_during_a_run_stops_it_at_once_with_results(tmp_path, recorder,
         err = tmp_path / "run.stderr"
         with err.open("w") as fe:
             proc = subprocess.Popen([*OMR, "run", "--config", str(CONFIGS[protocol]), "--duration", "60",
-                                     "--out", str(out)], cwd=ROOT, stdout=subprocess.PIPE, stderr=fe, text=True)
+                                     "--out", str(out)], cwd=ROOT, stdout=subprocess.PIPE, stderr=fe, text=True,
+                                    preexec_fn=as_from_a_terminal)
         try:
             end = time.monotonic() + START_S
             while time.monotonic() < end and not re.search(r"omr run: t +[1-9]", err.read_text()):
@@ -351,7 +359,7 @@ def _stage(stage: str, protocol: str, recorder: Recorder, tmp_path: Path, verdic
     k = recorder.mark()
     r = subprocess.run([sys.executable, str(ROOT / "tests" / "failpoints.py"), stage, "run", "--config",
                         str(CONFIGS[protocol]), "--duration", "2", "--out", str(tmp_path / stage), "--quiet"],
-                       cwd=ROOT, capture_output=True, text=True, timeout=180)
+                       cwd=ROOT, capture_output=True, text=True, timeout=180, preexec_fn=as_from_a_terminal)
     time.sleep(0.3)  # the last frames reach the recorder
     msgs = recorder.since(k)
     verdicts[stage] = (r.returncode, stopcheck.left_safe(msgs, protocol, NODES[protocol]),

@@ -73,6 +73,23 @@ def _positive(name: str, v: float, upper: float | None = None) -> None:
         raise UsageError(f"{name}: at most {upper:g} s, got {v:g}")
 
 
+def _run_robot(cfg: Any, controller: Any, duration: float | None, a: argparse.Namespace) -> tuple[dict, int]:
+    """check the run (duration, memory) and ``--out`` before a frame is sent, lock ``--out`` while it runs."""
+    from firmware_py.resources import output_bytes
+    from firmware_py.results import OutputFolder
+    from firmware_py.runtime import robot_config, run_robot
+    from tools.cli import check_run
+
+    run_cfg = robot_config(cfg)
+    check_run(run_cfg, "run", duration, figures=False, option="--seconds" if a.cmd == "spin" else "--duration")
+    need = output_bytes(run_cfg, "run", duration, figures=False, log_format="blf")
+    with OutputFolder(a.out, need):  # checked before the drives are touched, locked while it runs
+        m, rc = run_robot(cfg, controller, duration, a.out, status="off" if a.quiet else "lines")
+    if m["can"].get("log_error"):
+        print(f"omr {a.cmd}: {m['can']['log_error']}", file=sys.stderr)
+    return m, rc
+
+
 def _print_start_up(m: dict[str, Any], rc: int, folder: Path) -> None:
     s = m["safety"]
     lp = m["loop"]
@@ -81,17 +98,15 @@ def _print_start_up(m: dict[str, Any], rc: int, folder: Path) -> None:
     print(f"max |x2|/kc2 (estimated): {', '.join(f'{v:.2f}' for v in m['max_state_ratio']['x2'])}; "
           f"max |τ|: {', '.join(f'{v:.3f}' for v in m['max_abs_torque'])} N·m")
     print(f"safety: {s['state']} ({s['stop_reason']}){': ' + s['stop_detail'] if rc else ''}")
-    print(f"results: {folder}/metrics.json, trace.csv, can.blf")
+    log = "" if m["can"].get("log_error") else ", can.blf"
+    print(f"results: {folder}/metrics.json, trace.csv{log}")
 
 
 def cmd_run(a: argparse.Namespace) -> int:
     from firmware_py.config import load_config
-    from firmware_py.runtime import run_robot
 
-    if a.duration is not None:
-        _positive("--duration", a.duration)
     cfg = _with_bus(load_config(a.config), a)
-    m, rc = run_robot(cfg, a.controller, a.duration, a.out, status="off" if a.quiet else "lines")
+    m, rc = _run_robot(cfg, a.controller, a.duration, a)
     _print_start_up(m, rc, a.out / a.controller)
     return rc
 
@@ -99,7 +114,7 @@ def cmd_run(a: argparse.Namespace) -> int:
 def cmd_spin(a: argparse.Namespace) -> int:
     from firmware_py.config import load_config
     from firmware_py.controllers.spin import WheelTorqueTest
-    from firmware_py.runtime import robot_config, run_robot
+    from firmware_py.runtime import robot_config
 
     _positive("--seconds", a.seconds, SPIN_MAX_S)
     cfg = _with_bus(load_config(a.config), a)
@@ -115,7 +130,7 @@ def cmd_spin(a: argparse.Namespace) -> int:
     node = cfg.motors.drives().node_ids[a.wheel]
     print(f"omr spin: wheel {a.wheel} (node {node}) at {a.torque:g} N·m for {a.seconds:g} s; the other wheels "
           "at zero torque; the safety supervisor stops it at its limits", file=sys.stderr)
-    m, rc = run_robot(cfg, ctrl, a.seconds, a.out, status="off" if a.quiet else "lines")
+    m, rc = _run_robot(cfg, ctrl, a.seconds, a)
     _print_start_up(m, rc, a.out / ctrl.name)
     return rc
 
