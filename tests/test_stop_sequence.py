@@ -250,3 +250,20 @@ def test_signal_handlers_cover_sighup_and_keep_an_ignored_signal_ignored() -> No
     finally:
         for s, h in saved.items():
             signal.signal(s, h)
+
+
+def test_the_issue_reproduction_an_allocation_failure_arms_nothing(tmp_path, monkeypatch) -> None:
+    """Issue 10's reproduction: ``loop.telemetry_rows: 9007199254740992`` made the loop's constructor raise after
+    the axes were put in CLOSED_LOOP_CONTROL. check-config now refuses it (firmware_py.resources); and were an
+    allocation to fail anyway, the runtime builds the loop (every allocation of the run) before the first frame
+    that may arm a drive: nothing is sent at all."""
+    from firmware_py import telemetry
+
+    def no_memory(self, columns, rows):  # what np.zeros((9007199254740992, n)) raises
+        raise MemoryError(f"cannot allocate {rows} rows")
+
+    monkeypatch.setattr(telemetry.TelemetryRing, "__init__", no_memory)
+    result, out = _run(tmp_path, "odrive")
+    assert isinstance(result, MemoryError), result
+    msgs = _log(out)
+    assert not any(m.arbitration_id & 0x1F in (0x007, 0x00E, 0x018) for m in msgs), msgs[:5]  # no command at all
