@@ -36,7 +36,7 @@ from drivers.bringup import BringUp, BringUpResult, LockstepWait, RealtimeWait, 
 from drivers.bus import open_bus
 from drivers.motor_group import MotorGroup
 from firmware_py.buslog import BusLog
-from firmware_py.config import Config
+from firmware_py.config import Config, feasibility_problems
 from firmware_py.controllers import Controller, make_controller
 from firmware_py.drives import make_motor_group
 from firmware_py.estimator import StateEstimator, WheelStateEstimator
@@ -201,6 +201,12 @@ class Runtime:
         """
         assert self._in_session, "Runtime.run is called inside Runtime.session()"
         cfg, safety, group = self.cfg, self.safety, self.group
+        # the config's feasibility (CONTROL.md §3), again: a config changed after loading (command-line
+        # overrides) has not been through parse_config. Nothing is sent if it fails.
+        infeasible = [f"config: {p}" for p in feasibility_problems(cfg)]
+        if infeasible:
+            safety.startup_result(infeasible)
+            raise StartupError(infeasible, "config")
 
         def stop_requested() -> str:
             if safety.stop_requested:

@@ -267,3 +267,16 @@ def test_the_issue_reproduction_an_allocation_failure_arms_nothing(tmp_path, mon
     assert isinstance(result, MemoryError), result
     msgs = _log(out)
     assert not any(m.arbitration_id & 0x1F in (0x007, 0x00E, 0x018) for m in msgs), msgs[:5]  # no command at all
+
+
+def test_an_infeasible_config_is_refused_before_anything_is_sent(tmp_path) -> None:
+    """A config changed after loading (never through parse_config's checks) is checked again by the runtime
+    (CONTROL.md §3): kb1 = 0.9 > kc1 − A0 = 0.5 is a StartupError naming the key, and nothing goes out."""
+    from dataclasses import replace
+
+    cfg = load_config()
+    bad = replace(cfg, dsc=replace(cfg.dsc, kb1=(0.9, 0.5, 0.5)))
+    out = tmp_path / "o"
+    with pytest.raises(StartupError, match=r"config: dsc\.kb1\[0\]: 0\.9 must be ≤ kc1 − A0 = 0\.5"):
+        run_hil(bad, HILOptions(bus="virtual", clock="lockstep", duration=0.2, out=out, figures=False))
+    assert not any(m.arbitration_id & 0x1F in (0x007, 0x00E, 0x018) for m in _log(out))
