@@ -34,6 +34,10 @@ from dataclasses import dataclass
 
 import numpy as np
 
+#: how the fixed-rate loop is clocked (the registry the config's ``loop.clock`` and the CLI's ``--clock`` read):
+#: ``lockstep`` waits for the plant each cycle (simulated time), ``realtime`` runs on absolute wall-clock deadlines
+CLOCKS: tuple[str, ...] = ("lockstep", "realtime")
+
 # --------------------------------------------------------------------------------------------------
 # Loop statistics
 # --------------------------------------------------------------------------------------------------
@@ -72,6 +76,14 @@ class LoopStats:
         self.t_wake = np.zeros(n)
         self.missed = np.zeros(n, dtype=bool)
         self.clock = clock
+        self.cycles = 0
+        self.deadline_misses = 0
+        self._first_wake = 0.0
+        self._last_wake = 0.0
+        self._i = 0
+
+    def reset(self) -> None:
+        """Forget every recorded cycle (the arrays are kept)."""
         self.cycles = 0
         self.deadline_misses = 0
         self._first_wake = 0.0

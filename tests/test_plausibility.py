@@ -22,7 +22,7 @@ from drivers.motor_group import MotorGroup
 from drivers.protocol import REJECT_REASONS, REJECT_VALUE, get_protocol
 from drivers.wheel import WheelConfig, WheelFeedback
 from firmware_py.config import load_config, parse_config, wheel_speed_limit
-from hil.plant_sim import wheel_configs
+from firmware_py.drives import wheel_configs
 from tools.cli import main
 
 ROOT = Path(__file__).resolve().parents[1]

@@ -13,17 +13,22 @@ from collections.abc import Iterator, Sequence
 from pathlib import Path
 from typing import TYPE_CHECKING
 
+from tools.errors import UsageError  # a leaf module (figures and the subcommands raise it too)
+
 # everything of the project is imported lazily: main() installs its signal handlers within moments of the
-# start (drivers/ alone imports python-can, ~0.15 s)
+# start (drivers/ alone imports python-can, ~0.15 s); the parser, built after, reads the registries
 if TYPE_CHECKING:
     from drivers.bus import BusOpenError
     from firmware_py.config import Config
 
-CONTROLLER_NAMES = ("blf-dsc", "quadratic-dsc", "pd")
+__all__ = ["UsageError", "controller_names", "main", "summary_table"]
 
 
-class UsageError(Exception):
-    """A bad argument or input file (exit 2)."""
+def controller_names() -> tuple[str, ...]:
+    """The controllers, in the registry's order (the paper's: eq. 26, eq. 47, PD)."""
+    from firmware_py.controllers import CONTROLLERS
+
+    return tuple(CONTROLLERS)
 
 
 def _parser() -> argparse.ArgumentParser:
@@ -35,10 +40,11 @@ def _parser() -> argparse.ArgumentParser:
 
     s = sub.add_parser("sim", help="closed-loop numerical simulation (no CAN)")
     s.add_argument("--config", type=Path, default=None, help="YAML config (default: embedded paper scenario)")
-    s.add_argument("--controller", choices=(*CONTROLLER_NAMES, "all"), default="all")
+    s.add_argument("--controller", choices=(*controller_names(), "all"), default="all")
     s.add_argument("--out", type=Path, default=Path("out/sim"), help="output folder (default out/sim)")
     s.add_argument("--duration", type=float, default=None, help="run length [s] (default: sim.horizon)")
     s.add_argument("--no-figures", action="store_true", help="skip the PNG figures")
+    s.add_argument("--quiet", action="store_true", help="no progress line (there is none when not on a terminal)")
 
     c = sub.add_parser("check-config", help="validate a config file; exit 0 or 2")
     c.add_argument("file", type=Path)
@@ -52,10 +58,11 @@ def _parser() -> argparse.ArgumentParser:
     pl.add_argument("--config", type=Path, default=None,
                     help="bounds from this config (default: bounds.json beside each trace, else embedded paper)")
 
-    from tools import cli_hil, cli_replay, cli_tune
+    from tools import cli_hil, cli_replay, cli_robot, cli_tune
 
     cli_hil.add_parsers(sub)
     cli_replay.add_parsers(sub)
+    cli_robot.add_parsers(sub)
     cli_tune.add_parsers(sub)
     return p
 
@@ -95,10 +102,11 @@ def _load(path: Path | None):  # -> Config
 def cmd_sim(a: argparse.Namespace) -> int:
     from firmware_py.resources import output_bytes
     from firmware_py.results import OutputFolder, clear_outputs
+    from firmware_py.status import Progress, StatusLine, progress_mode
     from hil.sim import simulate, write_run
 
     cfg = _load(a.config)
-    names = CONTROLLER_NAMES if a.controller == "all" else (a.controller,)
+    names = controller_names() if a.controller == "all" else (a.controller,)
     figures_on = not a.no_figures
     check_run(cfg, "sim", a.duration, controllers=len(names), figures=figures_on)
     if figures_on:
@@ -108,11 +116,15 @@ def cmd_sim(a: argparse.Namespace) -> int:
     need = output_bytes(cfg, "sim", a.duration, controllers=len(names), figures=figures_on)
     results = []
     stop = threading.Event()
+    progress = Progress()
+    monitor = StatusLine(progress, mode=progress_mode(quiet=a.quiet), period_s=0.5, prefix="omr sim: ")
     with OutputFolder(a.out, need), stop_on_signals(stop) as caught:
-        for name in names:
+        for j, name in enumerate(names):
             if stop.is_set():
                 break
-            res = simulate(cfg, name, a.duration, stop=stop)
+            progress.start(0, f"{name} ({j + 1}/{len(names)})")
+            with monitor:
+                res = simulate(cfg, name, a.duration, stop=stop, progress=progress)
             if res.stop_reason == "signal":
                 res.metrics["stop_detail"] = caught[0] if caught else "signal"
             clear_outputs(a.out / res.controller)  # the earlier run's files never sit beside this one's
@@ -245,7 +257,7 @@ def cmd_check_config(a: argparse.Namespace) -> int:
 
     cfg = _load(a.file)
     # what sim / hil / run would fail on before they start: the memory of a run of sim.horizon
-    problems = memory_problems(memory_estimate(cfg, "sim", controllers=len(CONTROLLER_NAMES)), cfg)
+    problems = memory_problems(memory_estimate(cfg, "sim", controllers=len(controller_names())), cfg)
     problems += memory_problems(memory_estimate(cfg, "hil"), cfg)
     if problems:
         raise ConfigError(problems, source=str(a.file))
@@ -281,7 +293,8 @@ def cmd_describe_config(a: argparse.Namespace) -> int:
 _NO_SOCKETCAN_ADVICE = {
     "run": "omr run drives the robot's CAN interface (bus.interface: socketcan, bus.channel e.g. can0): run it on "
            "the robot computer, whose kernel has CAN support (CONFIG_CAN) and the CAN adapter's driver; to try "
-           "the controller without the robot, use `omr hil` (virtual bus)",
+           "the controller without the robot, use `omr hil` (virtual bus), or `omr run` against `omr plant` on "
+           "vcan0 (README, \"Try it without a robot\")",
     "hil": "use --bus virtual or socketcand here, or run the command inside ../shared/tools/vcan-uml/vcan-uml-run "
            "(a kernel with vcan0)",
     "plant": "use --bus virtual or socketcand here, or run the command inside ../shared/tools/vcan-uml/vcan-uml-run "
@@ -290,7 +303,7 @@ _NO_SOCKETCAN_ADVICE = {
 
 
 def bus_error_text(cmd: str, e: BusOpenError) -> str:
-    """The bus-open error with advice that fits the command (``omr run`` has no ``--bus`` option)."""
+    """The bus-open error with advice that fits the command (where the robot is, or how to play one)."""
     advice = _NO_SOCKETCAN_ADVICE.get(cmd) if getattr(e, "kind", "") == "no_socketcan" else None
     return f"{e.problem}: {advice}" if advice else str(e)
 
@@ -344,10 +357,12 @@ def _main(argv: Sequence[str] | None) -> int:
     parser = _parser()
     a = parser.parse_args(argv)  # bad arguments: argparse prints usage and exits 2
     setup_logging(a.verbose)
-    from tools import cli_hil, cli_replay, cli_tune
+    from tools import cli_hil, cli_replay, cli_robot, cli_tune
 
     handlers = {"sim": cmd_sim, "check-config": cmd_check_config, "describe-config": cmd_describe_config,
-                "plot": cmd_plot, **cli_hil.HANDLERS, **cli_replay.HANDLERS, **cli_tune.HANDLERS}
+                "plot": cmd_plot, **cli_hil.HANDLERS, **cli_replay.HANDLERS, **cli_robot.HANDLERS,
+                **cli_tune.HANDLERS}
+    from drivers.bringup import StartupError
     from drivers.bus import BusOpenError
     from firmware_py.results import OutputError
     from firmware_py.schema import ConfigError
@@ -374,7 +389,13 @@ def _main(argv: Sequence[str] | None) -> int:
         print(f"omr {a.cmd}: out of memory (the estimate of firmware_py.resources was too low: please report "
               "it with the config)", file=sys.stderr)
         return 1
-    except HILSetupError as e:  # drives absent / not ready: the run could not start
+    except StartupError as e:  # the drives could not be brought up: the run did not start
+        print(f"omr {a.cmd}: the drives could not be brought up ({len(e.problems)} problem"
+              f"{'s' if len(e.problems) != 1 else ''}); nothing was left armed:", file=sys.stderr)
+        for line in e.problems:
+            print(f"  {line}", file=sys.stderr)
+        return 1
+    except HILSetupError as e:  # the plant side of a HIL run could not be set up (hub, plant process)
         print(f"omr {a.cmd}: {e}", file=sys.stderr)
         return 1
     except KeyboardInterrupt as e:

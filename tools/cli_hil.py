@@ -1,29 +1,34 @@
-"""``omr hil``, ``omr plant`` and ``omr run``: the controller on a CAN bus (HIL or the real robot)."""
+"""``omr hil`` and ``omr plant``: the robot's runtime against the plant simulator on a CAN bus (``omr run`` is
+tools/cli_robot.py)."""
 
 from __future__ import annotations
 
 import argparse
-import json
 import sys
 from dataclasses import replace
 from pathlib import Path
 from typing import Any
 
 from drivers.canlog import LOG_FORMATS
+from drivers.registry import PROTOCOLS as _PROTOCOLS
 from firmware_py.config import Config
+from firmware_py.controllers import CONTROLLERS
 from firmware_py.resources import PLANT_MAX_S, duration_problem, output_bytes
-from tools.cli import UsageError, check_run
+from firmware_py.timing import CLOCKS
+from hil.buses import HIL_BUSES
+from tools.errors import UsageError
 
-BUSES = ("virtual", "socketcand", "socketcan")
-PROTOCOLS = ("odrive", "dji")
-CLOCKS = ("lockstep", "realtime")
+#: choices, from the registries (never typed again here)
+BUSES = tuple(HIL_BUSES)
+PROTOCOLS = tuple(_PROTOCOLS)
+CONTROLLER_NAMES = tuple(CONTROLLERS)
 
 
 def add_parsers(sub: Any) -> None:
     """Register the CAN-side subcommands on the ``omr`` parser."""
     h = sub.add_parser("hil", help="the controller loop against the plant simulator over CAN")
     h.add_argument("--config", type=Path, default=None, help="YAML config (default: embedded paper scenario)")
-    h.add_argument("--controller", choices=("blf-dsc", "quadratic-dsc", "pd"), default="blf-dsc")
+    h.add_argument("--controller", choices=CONTROLLER_NAMES, default="blf-dsc")
     h.add_argument("--bus", choices=BUSES, default="virtual")
     h.add_argument("--channel", default=None, help="bus channel (default: config bus.channel; virtual: a fresh one)")
     h.add_argument("--protocol", choices=PROTOCOLS, default=None, help="default: config motors.protocol")
@@ -37,6 +42,7 @@ def add_parsers(sub: Any) -> None:
     h.add_argument("--no-figures", action="store_true")
     h.add_argument("--mcap", action="store_true",
                    help="also write run.mcap: trace and CAN frames in one file for Foxglove (the mcap extra)")
+    h.add_argument("--quiet", action="store_true", help="no status line (there is none when not on a terminal)")
 
     p = sub.add_parser("plant", help="the plant simulator alone, answering on the bus as the motor drivers")
     p.add_argument("--config", type=Path, required=True)
@@ -48,12 +54,7 @@ def add_parsers(sub: Any) -> None:
     p.add_argument("--faults", type=Path, default=None)
     p.add_argument("--log", type=Path, default=None, help="write the true state history here (.npz)")
     p.add_argument("--port", type=int, default=None, help="socketcand hub port")
-
-    r = sub.add_parser("run", help="the real robot (socketcan), with the safety supervisor")
-    r.add_argument("--config", type=Path, required=True)
-    r.add_argument("--controller", choices=("blf-dsc", "quadratic-dsc", "pd"), default="blf-dsc")
-    r.add_argument("--duration", type=float, default=None)
-    r.add_argument("--out", type=Path, default=Path("out/run"))
+    p.add_argument("--quiet", action="store_true", help="no status line (there is none when not on a terminal)")
 
 
 def _with_clock(cfg: Config, clock: str | None) -> Config:
@@ -70,7 +71,6 @@ def _check_faults(path: Path | None) -> None:
 
 def _check_log_format(fmt: str) -> None:
     from drivers.canlog import CanLogError, check_format
-    from tools.cli import UsageError
 
     try:
         check_format(fmt)
@@ -79,7 +79,6 @@ def _check_log_format(fmt: str) -> None:
 
 
 def _check_mcap() -> None:
-    from tools.cli import UsageError
     from tools.mcapfile import McapMissingError, check_available
 
     try:
@@ -103,8 +102,9 @@ def _write_mcap(cfg: Any, o: Any) -> None:
 
 def cmd_hil(a: argparse.Namespace) -> int:
     from firmware_py.config import load_config
+    from firmware_py.status import progress_mode
     from hil.runner import HILOptions, run_hil
-    from tools.cli import effort_table, summary_table
+    from tools.cli import check_run, effort_table, summary_table
 
     _check_log_format(a.log_format)
     if a.mcap:
@@ -116,11 +116,20 @@ def cmd_hil(a: argparse.Namespace) -> int:
     need = output_bytes(run_cfg, "hil", a.duration, figures=not a.no_figures, log_format=a.log_format)
     o = HILOptions(controller=a.controller, bus=a.bus, channel=a.channel, protocol=a.protocol, clock=a.clock,
                    duration=a.duration, faults=a.faults, out=a.out, figures=not a.no_figures,
-                   log_format=a.log_format, port=a.port)
+                   log_format=a.log_format, port=a.port, status=progress_mode(quiet=a.quiet))
     from firmware_py.results import OutputFolder
 
+    telemetry: list[Any] = []
+    if o.figures:
+        o.on_telemetry = telemetry.append
     with OutputFolder(a.out, need):  # checked before the run, locked while it runs
         m, rc = run_hil(cfg, o)
+        if o.figures:  # the CLI draws (the runner never imports tools)
+            from tools import effort_figures, figures
+
+            figures.plot_dir(a.out / a.controller, cfg)
+            if telemetry:
+                effort_figures.from_telemetry(a.out / a.controller, a.controller, telemetry[0], cfg, m)
         if a.mcap and not m["can"].get("log_error"):
             _write_mcap(cfg, o)
     print(summary_table([m]))
@@ -148,6 +157,7 @@ def cmd_hil(a: argparse.Namespace) -> int:
 
 def cmd_plant(a: argparse.Namespace) -> int:
     from firmware_py.config import load_config
+    from firmware_py.status import progress_mode
     from hil.plant_process import run_plant
 
     cfg = load_config(a.config)
@@ -156,25 +166,7 @@ def cmd_plant(a: argparse.Namespace) -> int:
         raise UsageError(problem)
     _check_faults(a.faults)
     return run_plant(cfg, a.bus, a.channel, a.protocol or cfg.motors.protocol, a.clock, a.duration, a.faults,
-                     a.log, a.port)
+                     a.log, a.port, status=progress_mode(quiet=a.quiet))
 
 
-def cmd_run(a: argparse.Namespace) -> int:
-    from firmware_py.config import load_config
-    from hil.runner import run_robot
-
-    cfg = load_config(a.config)
-    run_cfg = _with_clock(cfg, "realtime")
-    check_run(run_cfg, "run", a.duration, figures=False)
-    need = output_bytes(run_cfg, "run", a.duration, figures=False, log_format="blf")
-    from firmware_py.results import OutputFolder
-
-    with OutputFolder(a.out, need):  # checked before the drives are touched, locked while it runs
-        m, rc = run_robot(cfg, a.controller, a.duration, a.out)
-    print(json.dumps(m["safety"]))
-    if m["can"].get("log_error"):
-        print(f"omr run: {m['can']['log_error']}", file=sys.stderr)
-    return rc
-
-
-HANDLERS: dict[str, Any] = {"hil": cmd_hil, "plant": cmd_plant, "run": cmd_run}
+HANDLERS: dict[str, Any] = {"hil": cmd_hil, "plant": cmd_plant}

@@ -65,8 +65,8 @@ def replay_frames(cfg: Config, frames: Iterable[can.Message], source: str = "<fr
     ``estimate=False``: the wheel states and cycles only (the est_* columns stay at the initial state), e.g. to
     find where the loop started in the log (``summary["t0_log_s"]``).
     """
-    from hil.plant_sim import wheel_configs  # the motors: section → WheelConfig (moving to the runtime)
-    from hil.runner import make_estimator  # the estimator the loop uses, from the same config
+    from firmware_py.drives import wheel_configs  # the motors: section → WheelConfig
+    from firmware_py.runtime import make_estimator  # the estimator the loop uses, from the same config
 
     protocol = get_protocol(cfg.motors.protocol)
     if hasattr(protocol, "speed_aided_unwrap"):  # as the loop's group: bus timestamps are the drive's clock
