@@ -247,3 +247,39 @@ def test_robust_writes_samples_share_and_percentiles(short, tmp_path, capsys):
     assert (out / "robust.png").is_file()
     assert "within all constraints" in capsys.readouterr().out
     time.sleep(0)
+
+
+def test_storage_retries_the_table_creation_race_of_workers_started_together(monkeypatch):
+    """Two workers on an empty PostgreSQL race to CREATE Optuna's tables; the loser's IntegrityError
+    ('duplicate key value violates unique constraint "pg_type_typname_nsp_index"', seen in this suite) is
+    retried, other errors are reported at once (exit-2 TuneError naming the URL)."""
+    from tools import tune
+
+    class IntegrityError(Exception):
+        pass
+
+    calls = []
+
+    class FakeStorages:
+        @staticmethod
+        def RDBStorage(url, engine_kwargs):
+            calls.append(url)
+            if len(calls) < 3:
+                raise IntegrityError('duplicate key value violates unique constraint "pg_type_typname_nsp_index"')
+            return "storage"
+
+    class FakeOptuna:
+        storages = FakeStorages
+
+    monkeypatch.setattr("time.sleep", lambda s: None)
+    assert tune._storage(FakeOptuna, "postgresql://x") == "storage"
+    assert len(calls) == 3
+
+    class BadURL:
+        class storages:  # noqa: N801
+            @staticmethod
+            def RDBStorage(url, engine_kwargs):
+                raise ValueError("Could not parse SQLAlchemy URL")
+
+    with pytest.raises(tune.TuneError, match="cannot open the study storage: ValueError"):
+        tune._storage(BadURL, "nonsense")

@@ -92,16 +92,32 @@ def _optuna() -> Any:
     return optuna
 
 
-def _storage(optuna: Any, url: str) -> Any:
-    """Optuna's RDB storage for ``url`` (clear errors for a bad URL or a missing driver)."""
-    try:
-        return optuna.storages.RDBStorage(url, engine_kwargs={"pool_pre_ping": True})
-    except ModuleNotFoundError as e:
-        raise TuneError(f"--storage {url}: the database driver is not installed ({e.name}); "
-                        "pip install '.[tune]' brings psycopg2 for PostgreSQL") from None
-    except Exception as e:  # sqlalchemy's ArgumentError/OperationalError: a URL or a server that does not work
-        raise TuneError(f"--storage {url}: cannot open the study storage: {type(e).__name__}: "
-                        f"{str(e).splitlines()[0][:300]}") from None
+def _storage(optuna: Any, url: str, attempts: int = 6) -> Any:
+    """Optuna's RDB storage for ``url`` (clear errors for a bad URL or a missing driver).
+
+    Workers started together on an empty database race to create Optuna's tables: the loser gets the
+    database's "already exists" / unique-violation error from ``CREATE TABLE``/``CREATE TYPE``. That is retried
+    (the tables are there by then); any other failure is reported at once.
+    """
+    import random
+    import time
+
+    for attempt in range(attempts):
+        try:
+            return optuna.storages.RDBStorage(url, engine_kwargs={"pool_pre_ping": True})
+        except ModuleNotFoundError as e:
+            raise TuneError(f"--storage {url}: the database driver is not installed ({e.name}); "
+                            "pip install '.[tune]' brings psycopg2 for PostgreSQL") from None
+        except Exception as e:  # sqlalchemy's ArgumentError/OperationalError: a URL or a server that does not work
+            text = str(e)
+            racing = type(e).__name__ in ("IntegrityError", "ProgrammingError") and (
+                "already exists" in text or "duplicate key" in text)
+            if racing and attempt + 1 < attempts:
+                time.sleep(0.2 + 0.3 * random.random())
+                continue
+            raise TuneError(f"--storage {url}: cannot open the study storage: {type(e).__name__}: "
+                            f"{text.splitlines()[0][:300]}") from None
+    raise AssertionError("unreachable")
 
 
 def _sampler(optuna: Any, name: str, seed: int) -> Any:
