@@ -26,7 +26,10 @@ from drivers.protocol import (
     REJECT_UNKNOWN_ID,
     REJECT_VALUE,
     MotorProtocol,
+    ProbeFrame,
     ProtocolConfigError,
+    Since,
+    Step,
 )
 from drivers.wheel import WheelConfig, WheelFeedback
 
@@ -155,12 +158,15 @@ class DJIProtocol(MotorProtocol):
     Parameters
     ----------
     full_scale_raw, full_scale_current_A : int, float
-        The command scale: ±full_scale_raw ↔ ±full_scale_current_A (C620: 16384 ↔ 20 A).
-    current_limit_A : float or None
-        Clamp commands to ±this [A] (default: the full scale).
-    speed_aided_unwrap : bool
-        Use the reported speed and bus timestamps to count whole turns lost in a feedback gap (default);
-        off, the shortest-way rule alone (exact while the rotor turns < ½ rev between frames).
+        The command scale: ±full_scale_raw ↔ ±full_scale_current_A (C620: 16384 ↔ 20 A). A command beyond the
+        full scale is sent as the full scale (what the field can carry); the torque limit itself is the safety
+        supervisor's (see :class:`~drivers.protocol.MotorProtocol`).
+    realtime_stamps : bool
+        See :class:`~drivers.protocol.MotorProtocol`: the default of ``speed_aided_unwrap``.
+    speed_aided_unwrap : bool or None
+        Use the reported speed and bus timestamps to count whole turns lost in a feedback gap (default: when
+        ``realtime_stamps``); off, the shortest-way rule alone (exact while the rotor turns < ½ rev between
+        frames).
     """
 
     name = "dji"
@@ -171,26 +177,21 @@ class DJIProtocol(MotorProtocol):
         self,
         full_scale_raw: int = C620_FULL_SCALE_RAW,
         full_scale_current_A: float = C620_FULL_SCALE_A,
-        current_limit_A: float | None = None,
-        speed_aided_unwrap: bool = True,
+        realtime_stamps: bool = True,
+        speed_aided_unwrap: bool | None = None,
     ) -> None:
-        super().__init__()
+        super().__init__(realtime_stamps)
         #: recover whole rotor turns hidden by a feedback gap from the reported speed and the frames' bus
         #: timestamps; only valid where those timestamps are the drive's clock (not in a lockstep simulation)
-        self.speed_aided_unwrap = bool(speed_aided_unwrap)
+        self.speed_aided_unwrap = self.realtime_stamps if speed_aided_unwrap is None else bool(speed_aided_unwrap)
         if not (isinstance(full_scale_raw, int) and 0 < full_scale_raw <= 32767):
             raise ProtocolConfigError(f"dji: full_scale_raw must be an int in 1..32767, got {full_scale_raw!r}")
         if not (math.isfinite(full_scale_current_A) and full_scale_current_A > 0.0):
             raise ProtocolConfigError(f"dji: full_scale_current_A must be > 0, got {full_scale_current_A!r}")
-        limit = full_scale_current_A if current_limit_A is None else current_limit_A
-        if not (math.isfinite(limit) and 0.0 < limit <= full_scale_current_A):
-            raise ProtocolConfigError(
-                f"dji: current_limit_A must be in (0, {full_scale_current_A}] A, got {current_limit_A!r}"
-            )
         self._full_scale_raw = full_scale_raw
         self._full_scale_f = float(full_scale_raw)
         self._A_per_raw = full_scale_current_A / full_scale_raw
-        self._raw_limit = min(full_scale_raw, round(limit / self._A_per_raw))
+        self._raw_limit = full_scale_raw  # the command field's range, not a torque limit
         self._tx: list[can.Message] = []
         self._slots: list[tuple[bytearray, int, float]] = []  # (frame data, byte offset, raw per N·m)
         self._index: dict[int, int] = {}
@@ -315,6 +316,39 @@ class DJIProtocol(MotorProtocol):
 
     def feedback_ids(self) -> tuple[int, ...]:
         return tuple(self._index)
+
+    # ---- bring-up and probing --------------------------------------------------------------------
+
+    def bring_up_steps(self) -> list[Step]:
+        """DJI bring-up: every ESC's feedback id (0x200 + id) is on the bus.
+
+        A C620 has no state to set: it applies every current command it gets (:attr:`commands_arm`), and the
+        bring-up's zero-current commands at the control rate keep its ~100 ms command timeout from cutting
+        the output while the loop starts.
+        """
+        self._require_configured()
+        ids = [w.node_id for w in self._wheels]
+
+        def present(fb: WheelFeedback, i: int, since: Since) -> bool:
+            return bool(fb.motion_count[i] > 0)
+
+        def absent(fb: WheelFeedback, i: int, since: Since) -> str:
+            return (f"no feedback frame 0x{feedback_id(ids[i]):03X} — check: the ESC is powered (its LED blinks); "
+                    f"CAN H/L wired to it and the bus terminated (120 Ω at both ends); its ESC id is {ids[i]} "
+                    "(the green LED blinks the id; set it in the ESC's ID-setting mode with its button); "
+                    "the link at 1 Mbit/s")
+
+        return [Step("presence", done=present, problem=absent, wall_clock=True)]
+
+    def probe_frame(self, msg: can.Message) -> ProbeFrame | None:
+        if msg.is_extended_id or msg.is_remote_frame or msg.is_error_frame or msg.is_fd or len(msg.data) != 8:
+            return None
+        esc = msg.arbitration_id - FEEDBACK_ID_BASE
+        if not MIN_ESC_ID <= esc <= MAX_ESC_ID:
+            return None
+        angle, rpm, current, temperature = decode_feedback(msg.data)
+        return ProbeFrame(esc, "feedback", f"angle {angle}, {rpm} rpm, current {raw_to_current(current):.2f} A, "
+                          f"{temperature} °C")
 
     def cycle_frames(self) -> tuple[tuple[int, ...], tuple[int, ...]]:
         return (8,) * len(self._tx), (8,) * self.n_wheels

@@ -108,6 +108,9 @@ class WheelFeedback:
         Last status (ODrive heartbeat) reported; ``STATE_UNKNOWN`` / 0 where none.
     status_stamp : ndarray of float
         Bus timestamp of the last status frame; NaN before the first.
+    status_count : ndarray of float
+        Number of status frames decoded per wheel (the bring-up waits for one *after* a request); whole numbers
+        in float64, as ``motion_count``.
     """
 
     __slots__ = (
@@ -123,6 +126,7 @@ class WheelFeedback:
         "rx_time",
         "speed",
         "stamp",
+        "status_count",
         "status_stamp",
         "temperature",
         "torque",
@@ -145,6 +149,7 @@ class WheelFeedback:
         self.axis_state = np.full(n, STATE_UNKNOWN, dtype=np.int64)
         self.axis_error = np.zeros(n, dtype=np.int64)
         self.status_stamp = np.full(n, np.nan)
+        self.status_count = np.zeros(n)
 
     def reset(self) -> None:
         """Forget every measurement; the arrays are kept (views stay valid), their values reset in place."""
@@ -154,5 +159,6 @@ class WheelFeedback:
             a.fill(np.nan)
         self.fresh.fill(False)
         self.motion_count.fill(0)
+        self.status_count.fill(0)
         self.axis_state.fill(STATE_UNKNOWN)
         self.axis_error.fill(0)

@@ -15,11 +15,32 @@ from pathlib import Path
 from typing import Any
 
 from drivers.bus import BUS_INTERFACES
+from drivers.registry import PROTOCOLS
 from firmware_py.model import RobotParams
+from firmware_py.reference import (  # the reference owns its parameters (re-exported here)
+    CircleConfig,
+    LemniscateConfig,
+    ReferenceConfig,
+    SinusoidConfig,
+    WaypointsConfig,
+    make_reference,
+)
 from firmware_py.safety import SafetyConfig, safety_problems
 from firmware_py.schema import ConfigError, Vec3, param, parse_section, read_yaml_mapping, section
+from firmware_py.timing import CLOCKS
 
-__all__ = ["Config", "ConfigError", "feasibility_problems", "load_config", "parse_config"]
+__all__ = [
+    "CircleConfig",
+    "Config",
+    "ConfigError",
+    "LemniscateConfig",
+    "ReferenceConfig",
+    "SinusoidConfig",
+    "WaypointsConfig",
+    "feasibility_problems",
+    "load_config",
+    "parse_config",
+]
 
 
 @dataclass(frozen=True)
@@ -74,73 +95,6 @@ class InitialConfig:
 
 
 @dataclass(frozen=True)
-class SinusoidConfig:
-    """x1d,i(t) = offset_i + amplitude_i sin(frequency_i t + phase_i)."""
-
-    amplitude: Vec3 = param((1.0, 1.5, 0.5), "amplitude per axis", "m, m, rad", ge=0)
-    frequency: Vec3 = param((0.2, 0.1, 0.1), "angular frequency per axis", "rad/s", ge=0)
-    phase: Vec3 = param((0.0, 0.0, 0.0), "phase per axis", "rad")
-    offset: Vec3 = param((0.0, 0.0, 0.0), "offset per axis", "m, m, rad")
-
-
-@dataclass(frozen=True)
-class CircleConfig:
-    """x = cx + R cos(ω t + φ), y = cy + R sin(ω t + φ); θ = θ_a sin(ω_θ t)."""
-
-    radius: float = param(0.8, "circle radius R", "m", gt=0)
-    omega: float = param(0.15, "angular rate ω along the circle", "rad/s")
-    phase: float = param(0.0, "start phase φ", "rad")
-    center: tuple[float, ...] = param((0.0, 0.0), "circle centre [cx, cy]", "m")
-    heading_amplitude: float = param(0.3, "heading oscillation amplitude θ_a", "rad", ge=0)
-    heading_frequency: float = param(0.1, "heading oscillation frequency ω_θ", "rad/s", ge=0)
-
-    def __post_init__(self) -> None:
-        if len(self.center) != 2:
-            raise ValueError(f"reference.circle.center: expected a list of 2 numbers, got {len(self.center)}")
-
-
-@dataclass(frozen=True)
-class LemniscateConfig:
-    """Lemniscate of Gerono: x = cx + a sin(ω t), y = cy + (a/2) sin(2 ω t); θ = θ_a sin(ω_θ t)."""
-
-    size: float = param(1.0, "half-width a of the figure eight", "m", gt=0)
-    omega: float = param(0.1, "angular rate ω", "rad/s")
-    center: tuple[float, ...] = param((0.0, 0.0), "centre [cx, cy]", "m")
-    heading_amplitude: float = param(0.3, "heading oscillation amplitude θ_a", "rad", ge=0)
-    heading_frequency: float = param(0.1, "heading oscillation frequency ω_θ", "rad/s", ge=0)
-
-    def __post_init__(self) -> None:
-        if len(self.center) != 2:
-            raise ValueError(f"reference.lemniscate.center: expected a list of 2 numbers, got {len(self.center)}")
-
-
-@dataclass(frozen=True)
-class WaypointsConfig:
-    """Waypoints from a CSV file (t, x, y, θ per line), interpolated; firmware_py/waypoints.py."""
-
-    file: str = param("", "CSV of t [s], x [m], y [m], theta [rad], one waypoint per line (header optional); a "
-                      "relative path is relative to the config file")
-    interpolation: str = param("pchip", "pchip: C1 shape-preserving cubic (Fritsch–Carlson), ẋ1d continuous, zero "
-                               "at both ends; linear: ẋ1d = the segment's slope (steps at the waypoints)",
-                               choices=("pchip", "linear"))
-
-
-@dataclass(frozen=True)
-class ReferenceConfig:
-    """Desired trajectory x1d(t); `kind` names which of the sub-sections is used."""
-
-    kind: str = param("sinusoid", "trajectory type", choices=("sinusoid", "circle", "lemniscate", "waypoints"))
-    sinusoid: SinusoidConfig = section(SinusoidConfig)
-    circle: CircleConfig = section(CircleConfig)
-    lemniscate: LemniscateConfig = section(LemniscateConfig)
-    waypoints: WaypointsConfig = section(WaypointsConfig)
-
-    def __post_init__(self) -> None:
-        if self.kind == "waypoints" and not self.waypoints.file:
-            raise ValueError("reference.waypoints.file: required when reference.kind is waypoints")
-
-
-@dataclass(frozen=True)
 class ConstraintsConfig:
     """State constraints |x1| < kc1, |x2| < kc2 and input saturation −tau_min ≤ τ ≤ tau_max (eq. 7–8)."""
 
@@ -182,6 +136,24 @@ class RobustConfig:
 
 
 @dataclass(frozen=True)
+class AdaptationConfig:
+    """Noise-robust modification of the adaptive laws (eq. 29): a departure from the paper (CONTROL.md §7).
+
+    With ``dead_zone`` on, inside the noise band |s_i| ≤ δ_i = n_sigma · σ_v,i / kb2_i² (the velocity barrier
+    amplifies the velocity noise σ_v by 1/kb2²) the weights Ŵ_i are frozen, and ρ̂ is driven by the dead-zoned
+    s̃_i = s_i − δ_i sat(s_i/δ_i) instead of s_i. ``rho_max`` projects ρ̂ onto [0, rho_max]. Both off: the paper's law.
+    """
+
+    dead_zone: bool = param(False, "dead zone on s in the adaptive laws of eq. 29 (Ŵ_i frozen while |s_i| ≤ δ_i, "
+                            "ρ̂ driven by s̃ = s − δ sat(s/δ)); off: the paper's law")
+    n_sigma: float = param(3.0, "half-width of the band in noise σ: δ_i = n_sigma · σ_v,i / kb2_i²", "", ge=0)
+    velocity_sigma: Vec3 | None = param(None, "σ_v of the measured velocity the band is sized to; null: the "
+                                        "estimator's steady-state Kalman σ (estimator, motors, sim.Ts)",
+                                        "m/s, m/s, rad/s", gt=0)
+    rho_max: float | None = param(None, "projection of ρ̂ onto [0, rho_max]; null: none (the paper's law)", "", gt=0)
+
+
+@dataclass(frozen=True)
 class DSCConfig:
     """Gains of the dynamic-surface controllers: blf-dsc (eq. 26) and quadratic-dsc (eq. 47) share them."""
 
@@ -196,6 +168,7 @@ class DSCConfig:
     differentiator: DifferentiatorConfig = section(DifferentiatorConfig)
     network: NetworkConfig = section(NetworkConfig)
     robust: RobustConfig = section(RobustConfig)
+    adaptation: AdaptationConfig = section(AdaptationConfig)
 
 
 @dataclass(frozen=True)
@@ -213,6 +186,14 @@ class SimConfig:
     horizon: float = param(50.0, "run length", "s", gt=0, le=86400)
     Ts: float = param(0.001, "control period of every loop: sim, HIL, robot (zero-order hold)", "s", gt=0, le=1.0)
     trace_every: int = param(10, "write every n-th step to trace.csv (metrics use every step)", "", ge=1)
+
+
+@dataclass(frozen=True)
+class MetricsConfig:
+    """What the run metrics cover (metrics.json)."""
+
+    transient_s: float = param(10.0, "the effort block (torque rms, Σ|Δτ| per second, time at the limits, final ρ̂) "
+                               "leaves out t < transient_s", "s", ge=0)
 
 
 def _check_drives(name: str, node_ids: tuple[int, ...], direction: tuple[int, ...]) -> None:
@@ -266,7 +247,7 @@ WHEEL_SPEED_HEADROOM = 10.0
 class MotorsConfig:
     """The wheel drives on the CAN bus; ``protocol`` names which sub-section is used."""
 
-    protocol: str = param("odrive", "motor-driver protocol", choices=("odrive", "dji"))
+    protocol: str = param("odrive", "motor-driver protocol", choices=tuple(PROTOCOLS))
     odrive: ODriveDrivesConfig = section(ODriveDrivesConfig)
     dji: DJIDrivesConfig = section(DJIDrivesConfig)
     max_wheel_speed: float | None = param(
@@ -300,7 +281,7 @@ class LoopConfig:
     """The fixed-rate control loop (period: sim.Ts)."""
 
     clock: str = param("lockstep", "lockstep: wait for the plant each cycle; realtime: wall-clock deadlines",
-                       choices=("lockstep", "realtime"))
+                       choices=CLOCKS)
     lockstep_timeout_s: float = param(0.5, "lockstep across processes: longest wait for a cycle's feedback", "s",
                                       gt=0)
     spin_s: float = param(0.0002, "realtime: busy-wait before each deadline", "s", ge=0, le=0.01)
@@ -373,6 +354,7 @@ class Config:
     dsc: DSCConfig = section(DSCConfig)
     pd: PDConfig = section(PDConfig)
     sim: SimConfig = section(SimConfig)
+    metrics: MetricsConfig = section(MetricsConfig)
     motors: MotorsConfig = section(MotorsConfig)
     bus: BusConfig = section(BusConfig)
     loop: LoopConfig = section(LoopConfig)
@@ -386,7 +368,6 @@ class Config:
 def _feasibility(cfg: Config) -> list[str]:
     """Cross-field conditions of CONTROL.md §2–3; each problem names the keys involved."""
     from firmware_py.blocks.differentiator import gain_condition_ok, min_lambda1
-    from firmware_py.reference import make_reference
 
     problems: list[str] = []
     ref = make_reference(cfg.reference)
@@ -448,8 +429,6 @@ def _feasibility(cfg: Config) -> list[str]:
 
 def warnings_for(cfg: Config) -> list[str]:
     """Conditions that are allowed but worth telling the user (e.g. kb2 above the conservative bound)."""
-    from firmware_py.reference import make_reference
-
     _A0, A1 = make_reference(cfg.reference).bounds()
     out = []
     c, d = cfg.constraints, cfg.dsc
@@ -528,8 +507,9 @@ def load_config(path: str | Path | None = None) -> Config:
     return parse_config(data, source=str(path))
 
 
-#: the file under config/ that is the embedded default (``omr sim`` without --config)
-DEFAULT_CONFIG_NAME = "paper.yaml"
+#: the file under config/ that is the embedded default (``omr sim`` without --config): the paper scenario tuned for
+#: measured signals; config/paper.yaml keeps the paper's own law and gains
+DEFAULT_CONFIG_NAME = "default.yaml"
 
 
 def shipped_config(name: str) -> Path:

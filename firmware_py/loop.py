@@ -7,8 +7,9 @@ One cycle (SYSTEM.md data flow), period ``sim.Ts``:
 2. collect the wheels' feedback (MotorGroup), note which wheels are fresh;
 3. estimate q, q̇ (Kalman filter per wheel + odometry);
 4. controller step → τ, given the period that passed since the previous step (a skipped period is a longer
-   step for its integrators); the safety supervisor checks — with the loop's own gap, which it does not blame
-   on the drives — and clamps τ (a second line of defence);
+   step for its integrators); the safety supervisor checks the cycle — with the loop's own gap, which it does
+   not blame on the drives — and clamps τ into the torque limits (the one place the limit is enforced; eq. 7–8's
+   sat inside eq. 26 is the law's model of the actuator);
 5. send τ; push one telemetry row (preallocated ring).
 
 Everything is allocated in the constructor. After the loop: metrics, the trace and the CAN log are
@@ -33,7 +34,7 @@ from firmware_py.controllers.base import N_SIGNALS
 from firmware_py.estimator import StateEstimator
 from firmware_py.safety import SafetySupervisor
 from firmware_py.telemetry import TelemetryRing
-from firmware_py.timing import DeadlineClock, LoopStats
+from firmware_py.timing import CLOCKS, DeadlineClock, LoopStats
 
 #: telemetry columns: loop time, estimated state, torques sent, controller signals, true state (if known)
 SIGNAL_COLUMNS = tuple(f"sig{i}" for i in range(N_SIGNALS))
@@ -91,7 +92,7 @@ class ControlLoop:
         after_send: Callable[[], None] | None = None,
         true_state: Callable[[], Any] | None = None,
     ) -> None:
-        assert clock in ("lockstep", "realtime")
+        assert clock in CLOCKS
         self.cfg = cfg
         self.Ts = cfg.sim.Ts
         self.ctrl = controller
@@ -107,12 +108,30 @@ class ControlLoop:
         self.fb_age = np.zeros(3)
         self.telemetry = TelemetryRing(TELEMETRY_COLUMNS, cfg.loop.telemetry_rows)
         self._row = np.zeros(len(TELEMETRY_COLUMNS))
+        #: the running loop's statistics (deadline misses…), for a status monitor; set by :meth:`run`
+        self.stats: LoopStats | None = None
 
-    def run(self, duration: float) -> LoopResult:
+    def prepare(self, duration: float) -> None:
+        """Allocate what a run of ``duration`` s needs (the per-cycle timing arrays), unless already there.
+
+        :class:`~firmware_py.runtime.Runtime` calls it before the bring-up: nothing is allocated between the
+        drives' arming and the first cycle (a large allocation under mlockall faults every page in).
+        """
+        need = round(duration / self.Ts) + self.safety.cfg.stop_cycles + 16
+        if self.stats is None or self.stats.step_s.shape[0] < need:
+            self.stats = LoopStats(need)
+        else:
+            self.stats.reset()
+
+    def run(self, duration: float, freeze_gc: bool | None = None) -> LoopResult:
         """Run for ``duration`` seconds of loop time, or until the supervisor stops the loop.
 
         The run ends with a safe stop in every case (``completed`` at the end of the horizon): zero torque
         for ``safety.stop_cycles`` cycles, sent before this returns.
+
+        ``freeze_gc`` (default ``loop.gc_freeze``): collect, freeze and disable the garbage collector for the
+        run, and restore it after. :class:`~firmware_py.runtime.Runtime` does that itself before the bring-up
+        and passes False.
 
         A cycle allocates nothing (``tests/test_alloc.py`` counts it): the values handed between the pieces
         are Python floats in preallocated lists (numpy element reads would make numpy scalars), the counters
@@ -121,7 +140,9 @@ class ControlLoop:
         Ts = self.Ts
         n = round(duration / Ts)
         nf = float(n)
-        stats = LoopStats(n + self.safety.cfg.stop_cycles + 16)
+        self.prepare(duration)
+        stats = self.stats
+        assert stats is not None
         lockstep = self.clock_mode == "lockstep"
         in_process = self.after_send is not None
         wait_s = 0.0 if in_process else self.cfg.loop.lockstep_timeout_s
@@ -152,7 +173,8 @@ class ControlLoop:
         if deadline is not None:
             group.send_torques(tau_cmd)  # zero torque: the drives' CAN watchdog is fed before the start-up work
         gc_was = gc.isenabled()
-        if self.cfg.loop.gc_freeze:
+        freeze = self.cfg.loop.gc_freeze if freeze_gc is None else freeze_gc
+        if freeze:
             gc.collect()
             gc.freeze()
             gc.disable()
@@ -273,7 +295,7 @@ class ControlLoop:
                     stats.record(t_done - t_wake, late)
                     kf += 1.0
         finally:
-            if self.cfg.loop.gc_freeze:
+            if freeze:
                 gc.unfreeze()
                 if gc_was:
                     gc.enable()

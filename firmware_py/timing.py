@@ -33,6 +33,10 @@ from dataclasses import dataclass
 
 import numpy as np
 
+#: how the fixed-rate loop is clocked (the registry the config's ``loop.clock`` and the CLI's ``--clock`` read):
+#: ``lockstep`` waits for the plant each cycle (simulated time), ``realtime`` runs on absolute wall-clock deadlines
+CLOCKS: tuple[str, ...] = ("lockstep", "realtime")
+
 # --------------------------------------------------------------------------------------------------
 # Loop statistics
 # --------------------------------------------------------------------------------------------------
@@ -98,6 +102,15 @@ class LoopStats:
     @property
     def deadline_misses(self) -> int:
         return int(self._misses)
+
+    def reset(self) -> None:
+        """Forget every recorded cycle (the arrays are kept)."""
+        self._cycles = 0.0
+        self._misses = 0.0
+        self._first_wake = 0.0
+        self._last_wake = 0.0
+        self._b = 0
+        self._j = 0
 
     def record(self, step_s: float, lateness_s: float, missed: bool = False, t_wake: float | None = None) -> None:
         """Record one cycle.

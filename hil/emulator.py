@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import heapq
 import importlib
+import math
 from abc import ABC, abstractmethod
 from collections.abc import Callable, Iterable, Sequence
 from typing import ClassVar, Protocol
@@ -20,6 +21,7 @@ from typing import ClassVar, Protocol
 import can
 
 from drivers.wheel import WheelConfig
+from firmware_py.config import Config
 
 
 class Plant(Protocol):
@@ -82,6 +84,9 @@ class MotorDriverEmulator(ABC):
 
     #: Protocol name, as in :data:`EMULATORS`.
     name: ClassVar[str] = ""
+    #: the drives send a status frame at a fixed rate that the bus's periodic tasks can carry
+    #: (``periodic_heartbeat=True`` constructor option)
+    periodic_status: ClassVar[bool] = False
 
     def __init__(
         self,
@@ -111,6 +116,9 @@ class MotorDriverEmulator(ABC):
         #: added to ``now`` in the timestamp of every frame sent: a realtime plant passes the drivers' clock as
         #: time since its start and sets this to that start on the bus timestamps' clock (time.time())
         self.stamp_offset = 0.0
+        #: frames are never stamped earlier than this (a lockstep bring-up runs before t = 0 and stamps 0:
+        #: CAN log formats keep times from the log's start, and a lockstep log's times are the loop's)
+        self.stamp_floor = -math.inf
 
     # ---- public ----------------------------------------------------------------------------------
 
@@ -149,6 +157,23 @@ class MotorDriverEmulator(ABC):
         self.tick(now)
         return n
 
+    @classmethod
+    def config_options(cls, cfg: Config, lockstep: bool) -> dict[str, object]:
+        """Constructor options from the configuration's ``hil:`` (and ``estimator:``) sections.
+
+        ``lockstep``: one feedback per cycle from :meth:`feedback_now`, no cyclic motion feedback.
+        """
+        return {}
+
+    def status_text(self) -> str:
+        """The drives' state in a few words, for a status line ("" if there is nothing to say)."""
+        return ""
+
+    @property
+    def cyclic_motion(self) -> bool:
+        """The drives send their motion feedback by themselves at a fixed rate (else: :meth:`feedback_now`)."""
+        return False
+
     @abstractmethod
     def is_torque_command(self, msg: can.Message) -> bool:
         """True if ``msg`` is a torque (current) command to one of these drives, whatever its payload."""
@@ -180,9 +205,9 @@ class MotorDriverEmulator(ABC):
             self.plant.set_wheel_torques(t[0], t[1], t[2])
 
     def _emit(self, msg: can.Message, now: float) -> None:
-        """Send ``msg`` (stamped ``now``: when it was sampled) through the fault hook, if any; a frame the hook
-        delays is stamped with the time it is sent (its arrival on the bus)."""
-        msg.timestamp = now + self.stamp_offset
+        """Send ``msg`` (stamped ``now`` — when it was sampled — or :attr:`stamp_floor` if later) through the fault
+        hook, if any; a frame the hook delays is stamped with the time it is sent (its arrival on the bus)."""
+        msg.timestamp = (now if now >= self.stamp_floor else self.stamp_floor) + self.stamp_offset
         hook = self.frame_hook
         if hook is None:
             self._send(msg)
@@ -205,7 +230,7 @@ class MotorDriverEmulator(ABC):
         pending = self._pending
         while pending and pending[0][0] <= now:
             when, _, msg = heapq.heappop(pending)
-            msg.timestamp = when + self.stamp_offset
+            msg.timestamp = (when if when >= self.stamp_floor else self.stamp_floor) + self.stamp_offset
             self._send(msg)
 
 

@@ -409,28 +409,3 @@ def open_virtual(transport: str, channel: str, **kw: Any) -> can.BusABC:
     from drivers.bus import open_bus
 
     return open_bus("virtual", channel, **kw)
-
-
-def start_can_log(listener: can.Listener, channel: str, inproc: bool, open_log_bus: Any,
-                  capacity: int = 1 << 18) -> Any:
-    """Start logging every frame of ``channel`` to ``listener``; returns ``stop()`` (idempotent).
-
-    In-process: a :class:`FrameLog` on the channel (no third bus, no notifier thread during the run), ``capacity``
-    frames per sender (:func:`firmware_py.resources.frame_log_capacity`). Otherwise ``open_log_bus()`` gives a bus
-    that hears everything, read by a python-can Notifier, as before.
-    """
-    if inproc:
-        log = FrameLog(channel, listener, capacity)
-        return log.close
-    bus = open_log_bus()
-    notifier = can.Notifier(bus, [listener], timeout=0.05)
-    done = []
-
-    def stop() -> None:
-        if done:
-            return
-        done.append(True)
-        notifier.stop()  # also stops (flushes, closes) the listener
-        bus.shutdown()
-
-    return stop

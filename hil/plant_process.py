@@ -9,6 +9,7 @@ from __future__ import annotations
 import contextlib
 import signal
 import threading
+from dataclasses import replace
 from pathlib import Path
 from typing import Any
 
@@ -17,16 +18,21 @@ import numpy as np
 from drivers.bus import open_bus
 from drivers.protocol import get_protocol
 from firmware_py.config import Config
+from firmware_py.drives import wheel_configs
 from firmware_py.results import write_atomic
+from firmware_py.status import StatusLine
 from hil.plant_sim import PlantSimulator
 
 
 def run_plant(cfg: Config, bus_kind: str, channel: str, protocol: str, clock: str, duration: float,
-              faults_path: Path | None, log: Path | None, port: int | None, can_log: Path | None = None) -> int:
-    """``omr plant``: the plant simulator alone, answering on the bus until duration or SIGTERM.
+              faults_path: Path | None, log: Path | None, port: int | None, status: str = "off",
+              can_log: Path | None = None) -> int:
+    """``omr plant``: the plant simulator alone, answering on the bus until ``duration`` or SIGINT/SIGTERM/SIGHUP.
 
-    ``can_log``: also log every frame on the bus to this file (a listening bus and python-can's Notifier in
-    this process, so that the controller's process has no logging thread competing with its loop).
+    ``status``: a status line (``tty``: rewritten in place; see :mod:`firmware_py.status`) with the drives'
+    time, the robot's time and pose, the frames handled and the drives' state. ``can_log``: also log every frame
+    on the bus to this file (a listening bus and python-can's Notifier in this process, so that the controller's
+    process has no logging thread competing with its loop).
     """
     faults = None
     if faults_path is not None:
@@ -38,7 +44,7 @@ def run_plant(cfg: Config, bus_kind: str, channel: str, protocol: str, clock: st
     def on_signal(signum: int, frame: Any) -> None:
         stop.set()
 
-    old = {s: signal.signal(s, on_signal) for s in (signal.SIGINT, signal.SIGTERM)}
+    old = {s: signal.signal(s, on_signal) for s in (signal.SIGINT, signal.SIGTERM, signal.SIGHUP)}
     kw: dict[str, Any] = {"host": "127.0.0.1", "port": port or cfg.bus.port} if bus_kind == "socketcand" else {}
     try:
         with contextlib.ExitStack() as stack:
@@ -63,12 +69,14 @@ def run_plant(cfg: Config, bus_kind: str, channel: str, protocol: str, clock: st
             timer = threading.Timer(duration, stop.set)
             timer.daemon = True
             timer.start()
+            monitor = StatusLine(plant.status_text, mode=status, period_s=0.5, prefix="omr plant: ")
             try:
-                if clock == "lockstep":
-                    plant.lockstep_serve(expected_frames=_torque_frames(protocol), stop=stop)
-                else:  # SCHED_FIFO as the loop's, one priority below (config loop.sched_fifo, loop.priority)
-                    fifo = cfg.loop.priority - 1 if cfg.loop.sched_fifo and cfg.loop.priority > 1 else None
-                    plant.run_realtime(stop, duration, fifo_priority=fifo)
+                with monitor:
+                    if clock == "lockstep":
+                        plant.lockstep_serve(expected_frames=_torque_frames(cfg, protocol), stop=stop)
+                    else:  # SCHED_FIFO as the loop's, one priority below (config loop.sched_fifo, loop.priority)
+                        fifo = cfg.loop.priority - 1 if cfg.loop.sched_fifo and cfg.loop.priority > 1 else None
+                        plant.run_realtime(stop, duration, fifo_priority=fifo)
             finally:
                 timer.cancel()
                 if log is not None:
@@ -80,11 +88,8 @@ def run_plant(cfg: Config, bus_kind: str, channel: str, protocol: str, clock: st
     return 0
 
 
-def _torque_frames(protocol: str) -> int:
-    """Torque command frames per control cycle (3 ODrive Set_Input_Torque, 1 DJI 0x200)."""
+def _torque_frames(cfg: Config, protocol: str) -> int:
+    """Torque command frames per control cycle of the configured drives (3 ODrive Set_Input_Torque, 1 DJI 0x200)."""
     p = get_protocol(protocol)
-    from drivers.wheel import WheelConfig
-
-    p.configure([WheelConfig(node_id=i + (0 if protocol == "odrive" else 1), torque_constant=0.0156)
-                 for i in range(3)])
-    return len(p.torque_messages([0.0, 0.0, 0.0]))
+    p.configure(wheel_configs(replace(cfg, motors=replace(cfg.motors, protocol=protocol))))
+    return len(p.cycle_frames()[0])

@@ -13,39 +13,16 @@ from __future__ import annotations
 import os
 import threading
 import time
-from typing import Any
 
 import can
 import numpy as np
 
-from drivers.wheel import WheelConfig
-from firmware_py.config import Config, wheel_speed_limit
+from drivers.motor_group import MotorGroup
+from firmware_py.config import Config
+from firmware_py.drives import wheel_configs
 from firmware_py.timing import DeadlineClock
-from hil.emulator import FrameHook, MotorDriverEmulator, get_emulator
+from hil.emulator import FrameHook, MotorDriverEmulator, emulator_class
 from hil.plant import RigidBodyPlant
-
-
-def wheel_configs(cfg: Config) -> list[WheelConfig]:
-    """The three drives from the ``motors:`` section (shared by the robot side and the emulator)."""
-    d = cfg.motors.drives()
-    vmax = wheel_speed_limit(cfg)  # feedback plausibility (REJECT_VALUE beyond it)
-    return [
-        WheelConfig(node_id=nid, gear_ratio=d.gear_ratio[i], direction=d.direction[i],
-                    torque_constant=d.torque_constant[i], max_speed=vmax)
-        for i, nid in enumerate(d.node_ids)
-    ]
-
-
-def emulator_options(cfg: Config, protocol: str) -> dict[str, Any]:
-    h = cfg.hil
-    if protocol == "odrive":
-        return {
-            "encoder_rate_hz": h.encoder_rate_hz, "heartbeat_rate_hz": h.heartbeat_rate_hz,
-            "watchdog_timeout_s": h.watchdog_timeout_s or None, "cpr": cfg.estimator.encoder_cpr,
-            "pos_noise_counts": h.pos_noise_counts, "vel_noise_rev_s": h.vel_noise, "seed": h.seed,
-        }
-    return {"feedback_rate_hz": h.encoder_rate_hz, "command_timeout_s": h.watchdog_timeout_s or 0.1,
-            "seed": h.seed}
 
 
 class PlantSimulator:
@@ -74,15 +51,11 @@ class PlantSimulator:
         self.body = RigidBodyPlant(cfg.plant, wheels=True)
         self.body.reset(cfg.initial.x1, cfg.initial.x2)
         self.tau = [0.0, 0.0, 0.0]
-        options = emulator_options(cfg, protocol)
-        for key in ("encoder_rate_hz", "feedback_rate_hz"):
-            if lockstep and key in options:
-                options[key] = 0.0  # lockstep: one feedback per cycle from feedback_now, none cyclic
-        if periodic_heartbeat and "heartbeat_rate_hz" in options:
+        cls = emulator_class(protocol)
+        options = cls.config_options(cfg, lockstep)  # lockstep: one feedback per cycle, none cyclic
+        if periodic_heartbeat and cls.periodic_status:
             options["periodic_heartbeat"] = True  # the bus's periodic tasks (kernel BCM on socketcan)
-        self.emulator: MotorDriverEmulator = get_emulator(
-            protocol, bus, self, wheel_configs(cfg), frame_hook=frame_hook, **options
-        )
+        self.emulator: MotorDriverEmulator = cls(bus, self, wheel_configs(cfg), frame_hook=frame_hook, **options)
         self.t = 0.0
         self.steps = 0
         self.lockstep = lockstep
@@ -207,11 +180,11 @@ class PlantSimulator:
             em.tick(wall)
 
     def _handle_queued(self, now: float) -> None:
-        """Handle every frame already on the bus; the first non-zero torque command starts the experiment.
+        """Handle every frame already on the bus; the first torque a drive applies (non-zero) starts the
+        experiment: the bring-up's zero-torque commands leave the robot standing at its initial state.
 
-        Zero-torque commands before it (the controller's start-up feeding the drives' watchdog) leave the robot
-        standing at its initial state. It starts when that frame was sent (its bus timestamp on the drivers'
-        clock, where known), not when this thread got to it: the loop's start-up may have held the GIL meanwhile.
+        It starts when that frame was sent (its bus timestamp on the drivers' clock, where known), not when this
+        thread got to it: the loop's start-up may have held the GIL meanwhile.
         """
         em = self.emulator
         recv = em.bus.recv
@@ -228,3 +201,62 @@ class PlantSimulator:
 
     def true_state(self) -> np.ndarray:
         return np.array(self.body.s[:6])
+
+    def status_text(self) -> str:
+        """One line for ``omr plant``'s status (read from another thread)."""
+        em = self.emulator
+        s = self.body.s
+        robot = (f"robot t {self.t:6.2f} s at ({s[0]:+.3f} m, {s[1]:+.3f} m, {s[2]:+.3f} rad)" if self.started
+                 else "robot waiting for the first torque")
+        drives = em.status_text()
+        return f"{robot} | frames rx {em.rx} tx {em.tx}" + (f" | {drives}" if drives else "")
+
+    def bring_up_wait(self, group: MotorGroup, t0: float = -1.0) -> LockstepBringUp:
+        """The bring-up's periods for a lockstep plant in this process (see :class:`LockstepBringUp`)."""
+        return LockstepBringUp(self, group, t0)
+
+
+class LockstepBringUp:
+    """A lockstep plant in the controller's process, during the bring-up (a :class:`drivers.bringup.Wait`).
+
+    The drives power up at simulated time ``t0`` < 0 and the bring-up runs on their clock, one control period
+    per :meth:`wait` (the emulator handles the commands, sends its cyclic frames and runs its watchdog; the
+    robot does not move: the plant integrates only in the loop's cycles). :meth:`finish` feeds zero torque up
+    to t = 0, where the loop starts, so that the drives' clock runs on without a jump. Frames before t = 0
+    are stamped 0 (CAN log formats count from the log's start; the log's times are the loop's). ``t0`` = −1 s
+    leaves ample time for the emulated bring-up (≈ 4 heartbeat periods, 0.4 s at 10 Hz).
+    """
+
+    simulated = True
+
+    def __init__(self, plant: PlantSimulator, group: MotorGroup, t0: float) -> None:
+        assert plant.lockstep, "LockstepBringUp needs a lockstep PlantSimulator"
+        self.plant, self.group = plant, group
+        self.Ts = plant.Ts
+        self.k0 = -round(-t0 / self.Ts)  # t = k·Ts on the same grid as the loop's
+        self.k = self.k0
+        plant.emulator.stamp_floor = 0.0  # before the experiment's clock starts, frames are stamped 0
+        group.tx_timestamp = 0.0
+        plant.emulator.tick(self.t)  # power-on
+
+    @property
+    def t(self) -> float:
+        return self.k * self.Ts
+
+    def wait(self) -> None:
+        self.k += 1
+        t = self.t
+        em = self.plant.emulator
+        em.pump(t)  # the commands sent at t − Ts, then the frames due by t
+        if not em.cyclic_motion:
+            em.feedback_now(t)  # lockstep: one motion feedback per period
+        self.group.collect(time.monotonic())  # what the drives sent (all of it is queued already)
+        self.group.tx_timestamp = max(t, 0.0)
+
+    def finish(self) -> None:
+        """Feed zero torque up to t = 0 (the loop's first cycle) and leave the first feedback at t = 0."""
+        zeros = (0.0,) * self.group.n_wheels
+        while self.k < 0:
+            self.group.send_torques(zeros)
+            self.wait()
+        self.plant.emulator.feedback_now(0.0)

@@ -17,8 +17,9 @@ import numpy as np
 from firmware_py.config import Config
 from firmware_py.controllers import SIGNALS, Controller, make_controller
 from firmware_py.controllers.base import N_SIGNALS
-from firmware_py.metrics import TRACE_COLUMNS, run_metrics, write_metrics, write_trace
+from firmware_py.metrics import TRACE_COLUMNS, effort_metrics, run_metrics, write_metrics, write_trace
 from firmware_py.model import WHEEL_ANGLES
+from firmware_py.status import Progress
 from hil.plant import RigidBodyPlant
 
 # columns of the in-memory log: t, x1, x2, controller signals
@@ -73,11 +74,12 @@ def true_drift(cfg: Config, t: np.ndarray, x1: np.ndarray, x2: np.ndarray) -> np
 
 
 def simulate(cfg: Config, controller: str | Controller, duration: float | None = None,
-             stop: threading.Event | None = None) -> SimResult:
+             stop: threading.Event | None = None, progress: Progress | None = None) -> SimResult:
     """Run one controller on the plant for ``duration`` (default: ``sim.horizon``).
 
     ``stop``: set (by a signal handler) to end the run early; the steps so far are the result, with
-    ``stopped`` and ``stop_reason`` ``"signal"``.
+    ``stopped`` and ``stop_reason`` ``"signal"``. ``progress``: its ``done`` is set to the step count every
+    1024 steps (and ``total`` to the steps to do), for a status line drawn by another thread.
     """
     ctrl = make_controller(controller, cfg) if isinstance(controller, str) else controller
     Ts = cfg.sim.Ts
@@ -94,10 +96,14 @@ def simulate(cfg: Config, controller: str | Controller, duration: float | None =
     interrupted = False
     w0 = time.perf_counter()
     k = 0
+    if progress is not None:
+        progress.total = n
     for k in range(n):
         if k and stopped():  # (at least one step: a result is never empty)
             interrupted = True  # the last row written is step k − 1
             break
+        if progress is not None and not k & 1023:
+            progress.done = k
         t = k * Ts
         tau = step(t, x1, x2)
         row = log[k]
@@ -118,6 +124,10 @@ def simulate(cfg: Config, controller: str | Controller, duration: float | None =
         ctrl.name, res_t, res_x1, res_x2, log[:, o_xd : o_xd + 3], log[:, o_tau : o_tau + 3],
         log[:, o_v : o_v + 3], c.kc1, c.kc2, c.tau_min, c.tau_max, Ts,
     )
+    o_rho = SIGNALS["rho_hat"][0] + 7
+    metrics["effort"] = effort_metrics(log[:, o_tau : o_tau + 3], log[:, o_v : o_v + 3],
+                                       log[:, o_rho] if hasattr(ctrl, "rho") else None, c.tau_min, c.tau_max, Ts,
+                                       cfg.metrics.transient_s)
     stopped_early = ctrl.breach or interrupted
     reason = ctrl.breach_reason if ctrl.breach else ("signal" if interrupted else ctrl.breach_reason)
     metrics["stopped"] = stopped_early

@@ -30,11 +30,12 @@ from drivers.motor_group import MotorGroup
 from drivers.protocol import get_protocol
 from firmware_py.config import load_config
 from firmware_py.controllers import make_controller
+from firmware_py.drives import wheel_configs
 from firmware_py.loop import ControlLoop
+from firmware_py.runtime import make_estimator
 from firmware_py.safety import SafetySupervisor
 from hil.inproc_bus import FrameLog, InProcessBus
-from hil.plant_sim import PlantSimulator, wheel_configs
-from hil.runner import make_estimator
+from hil.plant_sim import PlantSimulator
 
 WARMUP = 60  # first cycles: specialising interpreter, first-call caches, deque blocks
 MEASURED = 300

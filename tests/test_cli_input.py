@@ -217,17 +217,17 @@ def test_disk_filled_during_a_sim_on_a_real_tmpfs(capsys, tmp_path: Path, monkey
 
 
 def test_can_log_on_a_disk_filled_during_hil_leaves_complete_metrics(capsys, tmp_path: Path, monkeypatch) -> None:
-    import hil.runner
+    from firmware_py.loop import ControlLoop  # the loop of the runtime omr hil wraps
 
     d = _tmpfs(tmp_path, "4m")
     try:
-        real = hil.runner.ControlLoop.run
+        real = ControlLoop.run
 
-        def fill_then_run(self, duration):
+        def fill_then_run(self, duration, *a, **kw):
             _fill(d, leave=200_000)  # the CAN log (ASC, ≈ 60 B × 6000 frames/s) takes the rest mid-run
-            return real(self, duration)
+            return real(self, duration, *a, **kw)
 
-        monkeypatch.setattr(hil.runner.ControlLoop, "run", fill_then_run)
+        monkeypatch.setattr(ControlLoop, "run", fill_then_run)
         out = d / "o"
         rc, _o, err = _run(capsys, ["hil", "--config", _cfg(tmp_path, "sim:\n  horizon: 1.0\n"), "--no-figures",
                                     "--out", str(out), "--log-format", "asc"])

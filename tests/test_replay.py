@@ -20,7 +20,7 @@ import pytest
 from drivers.motor_group import MotorGroup
 from drivers.protocol import REJECT_UNKNOWN_ID, get_protocol
 from firmware_py.config import load_config
-from hil.plant_sim import wheel_configs
+from firmware_py.drives import wheel_configs
 from hil.runner import HILOptions, run_hil
 from tools.figures import read_table
 from tools.replay import COLUMNS, FIGURES, replay

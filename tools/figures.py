@@ -8,7 +8,7 @@ reads ``trace.csv`` back. The bounds (k_c1, k_c2, k_b1, k_b2, torque limits) are
 matplotlib is imported lazily (only when a figure is drawn) and only through the object-oriented
 :class:`matplotlib.figure.Figure` API with the Agg canvas — no pyplot, no global backend state, nothing left
 open. The robot-side install has no matplotlib: drawing then raises :class:`MatplotlibMissingError` (a
-:class:`tools.cli.UsageError`, exit 2).
+:class:`tools.errors.UsageError`, exit 2).
 """
 
 from __future__ import annotations
@@ -23,7 +23,7 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 
 from firmware_py.results import atomic_open, write_atomic
-from tools.cli import UsageError
+from tools.errors import UsageError
 
 if TYPE_CHECKING:
     from matplotlib.axes import Axes
@@ -348,10 +348,12 @@ def _fig_errors(tb: Table, b: Bounds, name: str, adaptive: bool) -> Figure:
 
 def _fig_nn(tb: Table, b: Bounds, name: str) -> Figure:
     del b
-    fig, axs = _new_figure(3, 1, f"{name}: NN estimate F̂ vs true F + d", (9, 7.5))
+    truth = _has(tb, FTRUE_COLS)  # a robot's trace has no true F (only a simulator knows it)
+    fig, axs = _new_figure(3, 1, f"{name}: NN estimate F̂" + (" vs true F + d" if truth else ""), (9, 7.5))
     t = tb["t"]
     for i, ax in enumerate(axs[:, 0]):
-        _line(ax, t, tb[FTRUE_COLS[i]], color="k", lw=1.2, ls="--", label="true F + d")
+        if truth:
+            _line(ax, t, tb[FTRUE_COLS[i]], color="k", lw=1.2, ls="--", label="true F + d")
         _line(ax, t, tb[FHAT_COLS[i]], color="C0", lw=1.4, label="NN estimate F̂")
         ax.set_ylabel(f"{AXIS_LABEL[i]} [{ACC_UNIT[i]}]")
         _legend(ax, ncol=2)

@@ -54,6 +54,10 @@ class RBFNetwork:
         self._k_decay = np.array(0.0)
         self._s_src: np.ndarray | None = None
         self._s_col = np.zeros((n_out, 1))
+        self._rows_src: np.ndarray | None = None
+        self._rows_col = np.zeros((n_out, 1))
+        self._ones_row = np.ones((1, N))
+        self._keep = np.empty((n_out, N))
 
     def reset(self, W0: float = 0.0) -> None:
         self.W.fill(W0)
@@ -103,4 +107,22 @@ class RBFNetwork:
         self._k_decay[()] = 1.0 - dt * Gamma * sigma
         np.multiply(dW, self._k_gain, out=dW)
         np.multiply(self.W, self._k_decay, out=self.W)
+        np.add(self.W, dW, out=self.W)
+
+    def adapt_rows(self, s: np.ndarray, keep: np.ndarray, Gamma: float, dt: float) -> None:
+        """One Euler step with a leakage factor per channel: Ŵ_i ← keep_i Ŵ_i + dt Γ S(Z) s_i.
+
+        ``keep`` has shape (n_out, 1): 1 − dt Γ σ for the σ-modified law of eq. 29, 1 with s_i = 0 to freeze a
+        channel (the dead zone of CONTROL.md §7); the arithmetic is that of :meth:`adapt`. Pass the same ``s``
+        and ``keep`` arrays every call (their views are kept); allocates nothing.
+        """
+        if s is not self._rows_src:
+            self._rows_src = s
+            self._rows_col = s.reshape(-1, 1)
+        dW = self._dW
+        np.dot(self._rows_col, self._S_row, out=dW)  # s_i S_j, exactly
+        self._k_gain[()] = dt * Gamma
+        np.multiply(dW, self._k_gain, out=dW)
+        np.dot(keep, self._ones_row, out=self._keep)  # keep_i in every column of row i (exact)
+        np.multiply(self.W, self._keep, out=self.W)
         np.add(self.W, dW, out=self.W)

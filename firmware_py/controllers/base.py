@@ -13,6 +13,7 @@ from typing import ClassVar
 
 import numpy as np
 
+from firmware_py import breach
 from firmware_py.config import Config
 from firmware_py.model import ReducedModel
 from firmware_py.reference import Reference, make_reference
@@ -57,8 +58,9 @@ class Controller(ABC):
             ro.flags.writeable = False
             self._views[name] = ro
         self.tau = self.signals[SIGNALS["tau"][0] : SIGNALS["tau"][0] + 3]  # writable, ours
-        #: set when a barrier |z| ≥ kb is reached or a value is not finite; the output is then zero torque
-        self.breach = False
+        #: a :mod:`firmware_py.breach` code (0 = none) once a barrier |z| ≥ kb is reached or a value is not
+        #: finite; the output is then zero torque, latched. ``breach_reason`` says it in words.
+        self.breach = breach.NONE
         self.breach_reason = ""
 
     # read-only internals for logging --------------------------------------------------------------
@@ -79,7 +81,7 @@ class Controller(ABC):
     def reset(self) -> None:
         """Return to the initial state (activate); allocates nothing."""
         self.signals.fill(0.0)
-        self.breach = False
+        self.breach = breach.NONE
         self.breach_reason = ""
 
     @abstractmethod
@@ -91,9 +93,10 @@ class Controller(ABC):
         step allocates nothing.
         """
 
-    def _safe(self, reason: str) -> np.ndarray:
-        """Safe state: zero torque, latched (CONTROL.md §3, 'go to the safe state')."""
-        self.breach = True
+    def _safe(self, code: int, reason: str) -> np.ndarray:
+        """Safe state: zero torque, latched (CONTROL.md §3, 'go to the safe state'); ``code`` from
+        :mod:`firmware_py.breach`, ``reason`` in words (built once, on the breaching step)."""
+        self.breach = code
         self.breach_reason = reason
         self.tau.fill(0.0)
         return self.tau

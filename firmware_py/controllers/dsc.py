@@ -4,6 +4,9 @@ Both follow the paper's derivation order in :meth:`DSCController.step`: step 1 (
 differentiator (eq. 19) → step 2 (z2, s, Ψ) → network (eq. 16–18) → law (eq. 26 / eq. 47) → saturation
 (eq. 7–8) → adaptation (eq. 29) → auxiliary system (eq. 23). They differ only where the paper says they do:
 the quadratic one uses s → z2, Ψ → z1, has no −½ s and no k3 λ terms and is unsaturated.
+
+A departure from the paper, off unless configured (``dsc.adaptation``, CONTROL.md §7): a dead zone on s in the
+adaptive laws of eq. 29 and a projection of ρ̂ (:meth:`DSCController._adapt_dead_zone`), for measured signals.
 """
 
 from __future__ import annotations
@@ -14,12 +17,14 @@ from typing import ClassVar
 
 import numpy as np
 
+from firmware_py import breach
 from firmware_py.blocks.antiwindup import AuxiliarySystem
 from firmware_py.blocks.differentiator import LevantDifferentiator
 from firmware_py.blocks.rbf import RBFNetwork, diagonal_centres
 from firmware_py.blocks.saturation import Saturation
 from firmware_py.config import Config
 from firmware_py.controllers.base import SIGNALS, Controller
+from firmware_py.noise import dead_zone_width
 
 _O = {k: v[0] for k, v in SIGNALS.items()}
 
@@ -41,6 +46,11 @@ class DSCController(Controller):
         self.kb2sq = tuple(k * k for k in d.kb2)
         self.Gamma, self.sigma = d.network.Gamma, d.network.sigma
         self.gamma_rho, self.sigma_rho, self.rho0 = d.robust.gamma_rho, d.robust.sigma_rho, d.robust.rho0
+        # noise-robust adaptation (CONTROL.md §7), a departure from the paper's eq. 29: a dead zone of half-width δ
+        # on s, a projection of ρ̂ onto [0, rho_max]; both off in the paper's law
+        self.dead_zone = d.adaptation.dead_zone
+        self.delta = dead_zone_width(cfg)
+        self.rho_max = d.adaptation.rho_max
         self.diff = LevantDifferentiator(d.differentiator.lambda1, d.differentiator.lambda2,
                                          d.differentiator.substeps)
         self.net = RBFNetwork(
@@ -60,6 +70,8 @@ class DSCController(Controller):
         self._Fh = [0.0] * 3  # F̂ as floats
         o = _O["s"]
         self._s_arr = self.signals[o : o + 3]  # s as an array view for the vectorised adaptive law
+        self._s_dz = np.zeros(3)  # dead zone: s_i where |s_i| > δ_i, else 0
+        self._leak = np.ones((3, 1))  # dead zone: per channel 1 − Ts Γ σ where |s_i| > δ_i, else 1 (frozen)
         self.rho = self.rho0
         self._first = True
 
@@ -101,7 +113,8 @@ class DSCController(Controller):
                 d2 = kb2sq[i] - e2 * e2
                 if not (d1 > 0.0 and d2 > 0.0):  # |z| ≥ kb (or NaN): constraint breach
                     self._log(xd, vd)
-                    return self._safe(f"barrier reached on axis {i}: |z1| = {abs(e1):.4g}, |z2| = {abs(e2):.4g}")
+                    return self._safe(breach.BARRIER,
+                                      f"barrier reached on axis {i}: |z1| = {abs(e1):.4g}, |z2| = {abs(e2):.4g}")
                 s[i] = e2 / d2  # s_i = z2 / (kb2² − z2²)
                 psi[i] = d2 * e1 / d1  # Ψ_i = (kb2² − z2²) z1 / (kb1² − z1²)
             else:
@@ -134,11 +147,11 @@ class DSCController(Controller):
         theta = q[2]
         if not theta - theta == 0.0:  # θ NaN/±Inf (eq. 47 has no barrier to catch it): G⁻¹(θ) is undefined
             self._log(xd, vd)
-            return self._safe("non-finite state")
+            return self._safe(breach.NON_FINITE_STATE, "non-finite state")
         v0, v1, v2 = self.model.g_inv_apply(theta, u[0], u[1], u[2])  # v = G⁻¹(θ) u
         if not (v0 - v0 == 0.0 and v1 - v1 == 0.0 and v2 - v2 == 0.0):  # NaN or ±Inf
             self._log(xd, vd)
-            return self._safe("non-finite torque demand")
+            return self._safe(breach.NON_FINITE_DEMAND, "non-finite torque demand")
         sig, tau = self.signals, self.tau
         if self.saturating:
             sat = self.sat  # (a bound method kept in a local would be an allocation)
@@ -151,8 +164,15 @@ class DSCController(Controller):
         # Adaptive laws (eq. 29), explicit Euler
         self._s_arr[0], self._s_arr[1], self._s_arr[2] = s[0], s[1], s[2]
         Ts = self.Ts if dt is None else dt  # the period this step integrates over
-        self.net.adapt(self._s_arr, self.Gamma, self.sigma, Ts)  # dŴ_i/dt = Γ (S s_i − σ Ŵ_i)
-        self.rho = rho + Ts * self.gamma_rho * (st - self.sigma_rho * rho)  # dρ̂/dt = γ_ρ (Σ s tanh(s/ε) − σ_ρ ρ̂)
+        if self.dead_zone:
+            st = self._adapt_dead_zone(s, eps, Ts)
+        else:
+            self.net.adapt(self._s_arr, self.Gamma, self.sigma, Ts)  # dŴ_i/dt = Γ (S s_i − σ Ŵ_i)
+        rho = rho + Ts * self.gamma_rho * (st - self.sigma_rho * rho)  # dρ̂/dt = γ_ρ (Σ s tanh(s/ε) − σ_ρ ρ̂)
+        rmax = self.rho_max
+        if rmax is not None:  # projection of ρ̂ onto [0, rho_max] (CONTROL.md §7; not in the paper)
+            rho = 0.0 if rho < 0.0 else (rmax if rho > rmax else rho)
+        self.rho = rho
         # Auxiliary system (eq. 23), Δτ = τ − v
         if self.saturating:
             self.aux.update(theta, t0 - v0, t1 - v1, t2 - v2, Ts)
@@ -172,6 +192,36 @@ class DSCController(Controller):
         if r <= 1.5:
             return n
         return n * (2 if r <= 2.5 else (3 if r <= 3.5 else 4))
+
+    def _adapt_dead_zone(self, s: list[float], eps: float, Ts: float) -> float:
+        """Eq. 29 with a dead zone on s — a departure from the paper (CONTROL.md §7, README "Noise-robust adaptation").
+
+            dŴ_i/dt = Γ (S(Z) s_i − σ Ŵ_i)   while |s_i| > δ_i;   0 in the band (Ŵ_i frozen: no learning, no leakage)
+            dρ̂/dt  = γ_ρ (Σ_i s̃_i tanh(s̃_i/ε) − σ_ρ ρ̂),   s̃_i = s_i − δ_i sat(s_i/δ_i)
+
+        The network weights are updated here; returns Σ s̃ tanh(s̃/ε) for the ρ̂ law.
+        """
+        delta, sw, leak = self.delta, self._s_dz, self._leak
+        keep = 1.0 - Ts * self.Gamma * self.sigma
+        tanh = math.tanh
+        st = 0.0
+        i = 0
+        while i < 3:  # (while, not for-range: no iterator object per step)
+            si, di = s[i], delta[i]
+            i += 1
+            if si > di:
+                sd = si - di
+            elif si < -di:
+                sd = si + di
+            else:
+                sw[i - 1] = 0.0
+                leak[i - 1, 0] = 1.0
+                continue
+            st += sd * tanh(sd / eps)
+            sw[i - 1] = si
+            leak[i - 1, 0] = keep
+        self.net.adapt_rows(sw, leak, self.Gamma, Ts)
+        return st
 
     def _log(self, xd: tuple[float, ...], vd: tuple[float, ...]) -> None:
         """Copy this step's internals into ``signals`` (3 floats per write; no allocation)."""

@@ -1,0 +1,79 @@
+"""The CAN log of a HIL run, by where the plant runs: nothing of it beside the loop while it runs.
+
+* the in-process bus (``hil.virtual_bus: inproc``): :class:`~hil.inproc_bus.FrameLog` — every sender records its
+  frames in a preallocated ring, written to the log when the run ends (no third bus, no notifier thread);
+* python-can's virtual bus: :class:`firmware_py.buslog.BusLog` (a third bus and a notifier thread, as the robot);
+* across processes (socketcand, socketcan): the plant's process writes it (``omr plant --can-log``), so the
+  loop's process has no logging thread; here only whether it is there once the plant has ended.
+
+Each is a context manager whose ``stop()`` returns why the log is incomplete (None: complete), like BusLog.
+Every log is written under its partial name and renamed when complete (:class:`firmware_py.results.CanLog`).
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+from types import TracebackType
+from typing import Any
+
+from drivers.canlog import open_can_log
+from firmware_py.config import Config
+from firmware_py.resources import frame_log_capacity
+from firmware_py.results import CanLog
+from hil.inproc_bus import FrameLog
+
+
+class _Stoppable:
+    def stop(self) -> str | None:  # pragma: no cover - overridden
+        raise NotImplementedError
+
+    def __enter__(self) -> _Stoppable:
+        return self
+
+    def __exit__(self, exc_type: type[BaseException] | None, exc: BaseException | None,
+                 tb: TracebackType | None) -> None:
+        self.stop()
+
+
+class InProcessLog(_Stoppable):
+    """The in-process channel's frame log into ``path`` (see the module docstring)."""
+
+    def __init__(self, channel: str, path: Path, capacity: int) -> None:
+        self.log = CanLog(path, open_can_log)
+        self.frames = FrameLog(channel, self.log, capacity)
+        self._error: str | None = None
+        self._stopped = False
+
+    def stop(self) -> str | None:
+        """Write the recorded frames, close and rename the log; returns why it is incomplete. Idempotent."""
+        if not self._stopped:
+            self._stopped = True
+            self.frames.close()
+            self._error = self.log.close()
+            if self._error is None and self.frames.dropped:
+                self._error = f"{self.log.path}: {self.frames.dropped} frames did not fit the log's ring"
+        return self._error
+
+
+class PlantProcessLog(_Stoppable):
+    """The log the plant's process writes: complete if it is there once that process has ended."""
+
+    def __init__(self, path: Path) -> None:
+        self.path = Path(path)
+
+    def stop(self) -> str | None:
+        if self.path.is_file():
+            return None
+        return f"{self.path}: the plant process wrote no CAN log (see plant.stderr)"
+
+
+def open_hil_log(cfg: Config, channel: str, path: Path, in_process: bool, bus_kw: dict[str, Any],
+                 cycles: int) -> Any:
+    """The CAN log of a HIL run (a context manager with ``stop() -> error or None``)."""
+    if not in_process:
+        return PlantProcessLog(path)
+    if cfg.hil.virtual_bus == "inproc":
+        return InProcessLog(channel, path, frame_log_capacity(cycles))
+    from firmware_py.buslog import BusLog
+
+    return BusLog("virtual", channel, path, None, **bus_kw)
