@@ -156,7 +156,7 @@ def test_dead_zone_from_the_estimator_is_the_kalman_filters_own_sigma():
     est.reset(cfg.initial.x1, cfg.initial.x2)
     for k in range(3000):
         est.update(k * 1e-3, [0.0] * 3, [0.0] * 3, [0.0] * 3)
-    p11 = w.filters[0].P[1, 1]
+    p11 = w.P[0][1, 1]  # the loop's filter (held to filterpy's KalmanFilter within 1e-12: test_estimator_inplace)
     angle_sigma = 2 * math.pi / 8192 / math.sqrt(12)
     _, _, p11_ss = kalman_steady_state(1e-3, e.accel_psd, angle_sigma, e.speed_sigma)
     assert p11_ss == pytest.approx(p11, rel=1e-6)

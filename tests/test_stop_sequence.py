@@ -79,11 +79,11 @@ def _at_step(monkeypatch: pytest.MonkeyPatch, k: int, action) -> None:
     step = BLFDSC.step
     count = {"n": 0}
 
-    def hooked(self: BLFDSC, t, x1, x2):
+    def hooked(self: BLFDSC, t, x1, x2, dt=None):
         count["n"] += 1
         if count["n"] == k:
             action()
-        return step(self, t, x1, x2)
+        return step(self, t, x1, x2, dt)
 
     monkeypatch.setattr(BLFDSC, "step", hooked)
 

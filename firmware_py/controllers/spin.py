@@ -9,6 +9,7 @@ reference to track.
 from __future__ import annotations
 
 import math
+from collections.abc import Sequence
 
 import numpy as np
 
@@ -31,7 +32,7 @@ class WheelTorqueTest(Controller):
             raise ValueError(f"torque must be finite, got {torque!r}")
         self.wheel, self.torque = wheel, float(torque)
 
-    def step(self, t: float, x1: np.ndarray, x2: np.ndarray) -> np.ndarray:
+    def step(self, t: float, x1: Sequence[float], x2: Sequence[float], dt: float | None = None) -> np.ndarray:
         tau = self.tau
         tau.fill(0.0)
         tau[self.wheel] = self.torque
