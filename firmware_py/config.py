@@ -318,8 +318,11 @@ class HILConfig:
     heartbeat_rate_hz: float = param(10.0, "ODrive heartbeat rate", "Hz", gt=0)
     watchdog_timeout_s: float = param(0.1, "driver watchdog: no command for this long → idle / zero current",
                                       "s", ge=0)
-    pos_noise_counts: float = param(0.0, "encoder angle noise std (before quantisation)", "counts", ge=0)
-    vel_noise: float = param(0.0, "speed measurement noise std", "rev/s", ge=0)
+    pos_noise_counts: float = param(0.0, "encoder angle noise std, before quantisation (ODrive: encoder counts, "
+                                    "estimator.encoder_cpr per motor rev; DJI: C620 angle counts, 8192 per rotor rev)",
+                                    "counts", ge=0)
+    vel_noise: float = param(0.0, "speed measurement noise std of the motor (DJI: sent ×60 in rpm, before rounding)",
+                             "rev/s", ge=0)
     seed: int = param(1, "random seed of noise and faults", "", ge=0)
     plant_with_loop: bool = param(False, "realtime in-process plant: its thread on the loop's CPU (loop.cpus, or the "
                                   "last CPU the process may use; both pinned for the run): a stall of that CPU then "

@@ -6,13 +6,16 @@ Emulated, per ESC:
   frames of another DLC than 8 are ignored; motor torque = current · torque_constant;
 * no command for ``command_timeout_s`` (about 100 ms on a C620): the current drops to zero;
 * feedback 0x200 + id at ``feedback_rate_hz``: rotor angle 0..8191 (13 bits per rotor revolution, wraps),
-  rotor speed [rpm] rounded to an integer, the current being applied (an ideal current loop), temperature.
+  rotor speed [rpm] rounded to an integer, the current being applied (an ideal current loop), temperature;
+* measurement noise (``hil.pos_noise_counts``, ``hil.vel_noise``, as the ODrive emulator takes them): Gaussian,
+  added before the quantisation, so the frames carry it as a C620's would — the angle noise in the C620's own
+  angle counts (8192 per rotor revolution), the speed noise given in rotor rev/s and sent ×60 in rpm, then
+  rounded to the whole count / rpm (:mod:`hil.noise`: seeded, the batched evaluator draws the same samples).
 """
 
 from __future__ import annotations
 
 import math
-import random
 from collections.abc import Sequence
 
 import can
@@ -21,6 +24,7 @@ from drivers import dji
 from drivers.wheel import WheelConfig
 from firmware_py.config import Config
 from hil.emulator import CyclicSchedule, FrameHook, MotorDriverEmulator, Plant
+from hil.noise import NormalStream
 
 _TAU = 2.0 * math.pi
 _I16_MAX = 32767
@@ -42,8 +46,11 @@ class DJIEmulator(MotorDriverEmulator):
         Reported temperature [°C].
     full_scale_raw, full_scale_current_A : int, float
         ±full_scale_raw ↔ ±full_scale_current_A (C620: 16384 ↔ 20 A).
-    rpm_noise_std : float
-        Standard deviation of Gaussian noise on the reported speed [rpm, before rounding].
+    pos_noise_counts : float
+        Standard deviation of Gaussian noise on the rotor angle [C620 angle counts, 8192 per rotor revolution;
+        before it is truncated to a whole count].
+    vel_noise_rev_s : float
+        Standard deviation of Gaussian noise on the rotor speed [rev/s; reported ×60 in rpm, before rounding].
     seed : int or None
         Seed of the noise generator.
     """
@@ -61,7 +68,8 @@ class DJIEmulator(MotorDriverEmulator):
         temperature_C: int = 30,
         full_scale_raw: int = dji.C620_FULL_SCALE_RAW,
         full_scale_current_A: float = dji.C620_FULL_SCALE_A,
-        rpm_noise_std: float = 0.0,
+        pos_noise_counts: float = 0.0,
+        vel_noise_rev_s: float = 0.0,
         seed: int | None = None,
         frame_hook: FrameHook | None = None,
     ) -> None:
@@ -75,14 +83,15 @@ class DJIEmulator(MotorDriverEmulator):
             raise ValueError(f"dji emulator: command_timeout_s must be >= 0, got {command_timeout_s!r}")
         if not 0 <= temperature_C <= 255:
             raise ValueError(f"dji emulator: temperature_C must be 0..255, got {temperature_C!r}")
-        if not rpm_noise_std >= 0.0:
-            raise ValueError("dji emulator: rpm_noise_std must be >= 0")
+        if not (pos_noise_counts >= 0.0 and vel_noise_rev_s >= 0.0):
+            raise ValueError("dji emulator: noise standard deviations must be >= 0")
         self.command_timeout_s = command_timeout_s
         self.temperature_C = int(temperature_C)
-        self.rpm_noise_std = rpm_noise_std
+        self.pos_noise_counts = pos_noise_counts
+        self.vel_noise_rpm = 60.0 * vel_noise_rev_s
         self.full_scale_raw = int(full_scale_raw)
         self._A_per_raw = full_scale_current_A / full_scale_raw
-        self._rng = random.Random(seed)
+        self._noise = NormalStream(seed)
         self._feedback = CyclicSchedule(feedback_rate_hz)
         #: per ESC, public for tests and fault models: the raw current being applied
         self.current_raw = [0] * 3
@@ -105,7 +114,8 @@ class DJIEmulator(MotorDriverEmulator):
     def config_options(cls, cfg: Config, lockstep: bool) -> dict[str, object]:
         h = cfg.hil
         return {"feedback_rate_hz": 0.0 if lockstep else h.encoder_rate_hz,
-                "command_timeout_s": h.watchdog_timeout_s or 0.1, "seed": h.seed}
+                "command_timeout_s": h.watchdog_timeout_s or 0.1,
+                "pos_noise_counts": h.pos_noise_counts, "vel_noise_rev_s": h.vel_noise, "seed": h.seed}
 
     @property
     def cyclic_motion(self) -> bool:
@@ -153,10 +163,13 @@ class DJIEmulator(MotorDriverEmulator):
         speeds = self.plant.wheel_speeds()
         for i in range(3):
             k = self._rev_per_rad[i]
-            angle = math.floor(angles[i] * k * dji.ANGLE_COUNTS) % dji.ANGLE_COUNTS
+            counts = angles[i] * k * dji.ANGLE_COUNTS
             rpm = speeds[i] * k * 60.0
-            if self.rpm_noise_std > 0.0:
-                rpm += self._rng.gauss(0.0, self.rpm_noise_std)
+            if self.pos_noise_counts > 0.0:  # the order of hil/noise.py: angle, then speed
+                counts += self.pos_noise_counts * self._noise.next()
+            if self.vel_noise_rpm > 0.0:
+                rpm += self.vel_noise_rpm * self._noise.next()
+            angle = math.floor(counts) % dji.ANGLE_COUNTS
             rpm = max(-_I16_MAX, min(_I16_MAX, round(rpm)))
             dji.pack_feedback(self._fb_msgs[i].data, angle, rpm, self.current_raw[i], self.temperature_C)
             self._emit(self._fb_msgs[i], now)

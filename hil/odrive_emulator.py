@@ -18,7 +18,8 @@ Emulated, per axis:
   the axis goes IDLE. The input torque is kept across states, as ``Controller::input_torque_`` is: an axis
   that enters closed loop applies the last torque it was sent (the bring-up sends zero before it asks);
 * cyclic Get_Encoder_Estimates and Heartbeat (rates settable, 0 = off), and the RTR request for encoder
-  estimates; position quantised to ``cpr`` counts per motor revolution, optional Gaussian noise;
+  estimates; position quantised to ``cpr`` counts per motor revolution, optional Gaussian noise (before the
+  quantisation; :mod:`hil.noise`: seeded, the batched evaluator draws the same samples);
 * the CAN watchdog (``axis.config.watchdog_timeout``): if not fed for ``watchdog_timeout_s`` the axis error
   ``WATCHDOG_TIMER_EXPIRED`` (0x800) is set, in any state (as ``Axis::watchdog_check``), and a closed-loop axis
   goes IDLE. Firmware 0.5.x feeds it on every frame addressed to the axis (``CANSimple::do_command``);
@@ -28,7 +29,6 @@ Emulated, per axis:
 from __future__ import annotations
 
 import math
-import random
 import struct
 from collections.abc import Sequence
 
@@ -38,6 +38,7 @@ from drivers import odrive as od
 from drivers.wheel import WheelConfig
 from firmware_py.config import Config
 from hil.emulator import CyclicSchedule, FrameHook, MotorDriverEmulator, Plant
+from hil.noise import NormalStream
 
 _IDLE = int(od.AxisState.IDLE)
 _CLOSED_LOOP = int(od.AxisState.CLOSED_LOOP_CONTROL)
@@ -71,7 +72,7 @@ class ODriveEmulator(MotorDriverEmulator):
     pos_noise_counts, vel_noise_rev_s : float
         Standard deviations of Gaussian noise on position [counts, before quantisation] and velocity [rev/s].
     seed : int or None
-        Seed of the noise generator.
+        Seed of the noise generator (:class:`hil.noise.NormalStream`).
     torque_limit_Nm : float
         The axis' torque limit [N·m, motor].
     control_mode : int
@@ -120,7 +121,7 @@ class ODriveEmulator(MotorDriverEmulator):
         self.pos_noise_counts = pos_noise_counts
         self.vel_noise_rev_s = vel_noise_rev_s
         self.torque_limit_Nm = torque_limit_Nm
-        self._rng = random.Random(seed)
+        self._noise = NormalStream(seed)
         self._encoder = CyclicSchedule(encoder_rate_hz)
         self._heartbeat = CyclicSchedule(heartbeat_rate_hz)
         #: per axis, public for tests and fault models
@@ -310,8 +311,8 @@ class ODriveEmulator(MotorDriverEmulator):
         counts = angles[i] * k * self.cpr
         vel = speeds[i] * k
         if self.pos_noise_counts > 0.0:
-            counts += self._rng.gauss(0.0, self.pos_noise_counts)
+            counts += self.pos_noise_counts * self._noise.next()  # the order of hil/noise.py
         if self.vel_noise_rev_s > 0.0:
-            vel += self._rng.gauss(0.0, self.vel_noise_rev_s)
+            vel += self.vel_noise_rev_s * self._noise.next()
         od.pack_encoder_estimates(self._enc_msgs[i].data, round(counts) / self.cpr, vel)
         self._emit(self._enc_msgs[i], now)

@@ -24,6 +24,19 @@ from firmware_py.timing import DeadlineClock
 from hil.emulator import FrameHook, MotorDriverEmulator, emulator_class
 from hil.plant import RigidBodyPlant
 
+#: in-process lockstep ``omr hil``: the drives power up this long before the loop's first cycle (t = 0) and the
+#: bring-up runs on their clock (:class:`LockstepBringUp`)
+LOCKSTEP_POWER_ON_S = -1.0
+
+
+def lockstep_feedbacks_before_loop(Ts: float, t0: float = LOCKSTEP_POWER_ON_S) -> int:
+    """Motion feedbacks a lockstep drive sends from power-on at ``t0`` before the one the loop reads first at t = 0.
+
+    One per bring-up period (:meth:`LockstepBringUp.wait`, k = k0 + 1 … 0); the batched evaluator skips as many
+    noise samples (``hil/noise.py``) to draw the ones the loop's readings carry.
+    """
+    return round(-t0 / Ts)
+
 
 class PlantSimulator:
     """True robot + motor-driver emulator on ``bus``.
@@ -211,7 +224,7 @@ class PlantSimulator:
         drives = em.status_text()
         return f"{robot} | frames rx {em.rx} tx {em.tx}" + (f" | {drives}" if drives else "")
 
-    def bring_up_wait(self, group: MotorGroup, t0: float = -1.0) -> LockstepBringUp:
+    def bring_up_wait(self, group: MotorGroup, t0: float = LOCKSTEP_POWER_ON_S) -> LockstepBringUp:
         """The bring-up's periods for a lockstep plant in this process (see :class:`LockstepBringUp`)."""
         return LockstepBringUp(self, group, t0)
 
@@ -233,7 +246,7 @@ class LockstepBringUp:
         assert plant.lockstep, "LockstepBringUp needs a lockstep PlantSimulator"
         self.plant, self.group = plant, group
         self.Ts = plant.Ts
-        self.k0 = -round(-t0 / self.Ts)  # t = k·Ts on the same grid as the loop's
+        self.k0 = -lockstep_feedbacks_before_loop(self.Ts, t0)  # t = k·Ts on the same grid as the loop's
         self.k = self.k0
         plant.emulator.stamp_floor = 0.0  # before the experiment's clock starts, frames are stamped 0
         group.tx_timestamp = 0.0

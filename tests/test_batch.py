@@ -145,16 +145,35 @@ def test_batched_estimator_equals_scalar_for_random_parameters(paper):
     assert np.allclose(wheel_matrix(0.0, 0.5)[0], [0.0, 1.0, 0.5])
 
 
-@pytest.mark.parametrize("protocol", ["odrive", "dji"])
-def test_batched_loop_reproduces_lockstep_hil(paper, tmp_path, protocol):
-    """The tuner's objective is what `omr hil` measures: same quantisation, estimator, order (2 s, lockstep)."""
+#: encoder noise of the noisy cases: the upper end of `omr robust`'s ranges (tools/robust.py), seeded
+NOISE = {"pos_noise_counts": 1.0, "vel_noise": 0.01, "seed": 5}
+
+
+@pytest.mark.parametrize(("protocol", "noisy"), [("odrive", False), ("dji", False), ("odrive", True), ("dji", True)])
+def test_batched_loop_reproduces_lockstep_hil(paper, tmp_path, protocol, noisy):
+    """The tuner's objective is what `omr hil` measures: same quantisation, noise, estimator, order (2 s, lockstep).
+
+    With noise on, each candidate draws the emulator's very samples (hil/noise.py): the same metrics, not only the
+    same distribution; a batch of two (the noisy candidate beside a noise-free one) gives the noisy one's figures.
+    """
     from hil.runner import HILOptions, run_hil
 
     cfg = replace(paper, sim=replace(paper.sim, horizon=2.0))
+    if noisy:
+        cfg = replace(cfg, hil=replace(cfg.hil, **NOISE))
     m_hil, rc = run_hil(cfg, HILOptions(protocol=protocol, out=tmp_path, figures=False))
     assert rc == 0
     cfg_p = replace(cfg, motors=replace(cfg.motors, protocol=protocol))
-    m_b = evaluate([cfg_p])[0].metrics
+    if noisy:
+        quiet = replace(cfg_p, hil=replace(cfg_p.hil, pos_noise_counts=0.0, vel_noise=0.0))
+        r_quiet, r_noisy = evaluate([quiet, cfg_p])
+        m_b = r_noisy.metrics
+        # the noise acted: the velocity estimate's rms error (paper.yaml, 2 s) is 0.5–1.4 mm/s without noise and
+        # 3.3–5.1 mm/s with it, on either protocol (measured; ≥ 2.5× wheel by wheel)
+        quiet_err = r_quiet.metrics["estimator"]["velocity_rms_error"]
+        assert min(m_b["estimator"]["velocity_rms_error"]) > 2.0 * max(quiet_err)
+    else:
+        m_b = evaluate([cfg_p])[0].metrics
     for key in ("final_rms_error", "rms_error", "max_abs_torque", "max_abs_demand", "saturation_fraction"):
         np.testing.assert_allclose(m_b[key], m_hil[key], rtol=1e-9, atol=1e-12, err_msg=key)
     for key in ("x1", "x2"):

@@ -339,6 +339,53 @@ def test_dji_feedback_angle_wrap_rpm_current(pair: tuple[can.BusABC, can.BusABC]
     }
 
 
+def _dji_noise_frames(probe: can.BusABC, emu: DJIEmulator, n: int) -> list[tuple[int, int, int]]:
+    out = []
+    for k in range(n):
+        emu.feedback_now(k * 1e-3)
+        out += [(m.arbitration_id, *dji.decode_feedback(m.data)[:2]) for m in _drain(probe)]
+    return out
+
+
+def test_dji_noise_in_angle_counts_and_rev_s_seeded(pair: tuple[can.BusABC, can.BusABC]) -> None:
+    """hil.pos_noise_counts / hil.vel_noise reach the C620 frames: angle noise in its counts (8192/rotor rev), the
+    speed noise given in rev/s and sent in rpm (×60), both before the quantisation; same seed, same frames."""
+    bus, probe = pair
+    plant = FakePlant()
+    tau = 2 * math.pi
+    # every rotor at 4096.5 counts (wheel 0 gear 2; wheel 1 gear 5 dir −1; wheel 2 gear 1)
+    plant.angles = [tau * 0.5 * 4096.5 / 8192, -tau * 0.2 * 4096.5 / 8192, tau * 4096.5 / 8192]
+    plant.speeds = [0.0, 0.0, 0.0]
+    opts = {"feedback_rate_hz": 0, "pos_noise_counts": 3.0, "vel_noise_rev_s": 0.5, "seed": 11}
+    emu = DJIEmulator(bus, plant, DJI_WHEELS, **opts)  # type: ignore[arg-type]
+    fb = _dji_noise_frames(probe, emu, 700)
+    assert len(fb) == 2100
+    angle = [a for _, a, _ in fb]
+    rpm = [r for _, _, r in fb]
+    # floor(4096.5 + N(0, 3²)): mean 4096.0 (the floor takes 0.5 off), σ = √(3² + 1/12) = 3.014; 3σ/√n ≈ 0.2
+    assert statistics.fmean(angle) == pytest.approx(4096.0, abs=0.25)
+    assert statistics.stdev(angle) == pytest.approx(3.014, rel=0.1)
+    # 0.5 rev/s = 30 rpm σ (rounded: √(30² + 1/12)); 3σ/√n ≈ 2 rpm
+    assert statistics.fmean(rpm) == pytest.approx(0.0, abs=2.0)
+    assert statistics.stdev(rpm) == pytest.approx(30.0, rel=0.1)
+    # seeded: the same seed sends the same frames, another seed others
+    assert _dji_noise_frames(probe, DJIEmulator(bus, plant, DJI_WHEELS, **opts), 700) == fb  # type: ignore[arg-type]
+    other = DJIEmulator(bus, plant, DJI_WHEELS, **{**opts, "seed": 12})  # type: ignore[arg-type]
+    assert _dji_noise_frames(probe, other, 700) != fb
+
+
+def test_dji_emulator_takes_the_hil_noise_keys() -> None:
+    from dataclasses import replace
+
+    from firmware_py.config import load_config
+
+    cfg = load_config()
+    cfg = replace(cfg, hil=replace(cfg.hil, pos_noise_counts=0.7, vel_noise=0.003, seed=9))
+    for lockstep in (True, False):
+        o = DJIEmulator.config_options(cfg, lockstep)
+        assert (o["pos_noise_counts"], o["vel_noise_rev_s"], o["seed"]) == (0.7, 0.003, 9)
+
+
 def test_dji_cyclic_rate(pair: tuple[can.BusABC, can.BusABC]) -> None:
     bus, probe = pair
     emu = DJIEmulator(bus, FakePlant(), DJI_WHEELS, feedback_rate_hz=1000.0)

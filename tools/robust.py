@@ -10,7 +10,7 @@ the initial state drawn at random; the controller's nominal model and gains stay
 | ``plant.m``, ``plant.Iv``, ``plant.Iw`` | × [0.9, 1.1], × [0.85, 1.15], × [0.85, 1.15] |
 | ``plant.r`` (wheel radius) | × [0.98, 1.02] |
 | ``plant.disturbance.amplitude`` / ``.frequency`` | × [0.5, 1.5] each, per wheel; phase in [0, 2π) |
-| ``hil.pos_noise_counts``, ``hil.vel_noise`` (ODrive) | [0, 1] counts, [0, 0.01] rev/s |
+| ``hil.pos_noise_counts``, ``hil.vel_noise`` (ODrive and DJI) | [0, 1] counts, [0, 0.01] rev/s |
 | ``initial.x1``, ``initial.x2`` | ± [0.05 m, 0.05 m, 0.05 rad], ± [0.02 m/s, 0.02 m/s, 0.02 rad/s]; redrawn until the
   start is feasible (|z1(0)| < kb1, |z2(0)| < kb2, inside kc: CONTROL.md §3) |
 

@@ -92,7 +92,7 @@ def evaluate(cfgs: Sequence[Config], controller: str = "blf-dsc", duration: floa
     # the scalar filter builds F, B, Q for 1 ms and rebuilds them when the period moves by > 2 %
     dt_model = 1e-3 if abs(Ts - 1e-3) <= 0.02 * 1e-3 else Ts
     plant = BatchPlant(cfgs)
-    drives = BatchDrives(cfgs, seeds)
+    drives = BatchDrives(cfgs, seeds, Ts)
     est = BatchEstimator(cfgs, dt_model)
     ctrl = BatchDSC(cfgs, barrier=BATCH_CONTROLLERS[controller])
     a = np.asarray

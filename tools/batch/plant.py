@@ -10,11 +10,14 @@ What the drives do to the signals, per protocol (the emulators' and codecs' arit
   round(φ·gear·dir/2π · cpr + noise)/cpr and velocity ω·gear·dir/2π + noise [rev, rev/s] as float32, read back
   × 2π × dir/gear;
 * DJI C620: current command round(τ/(gear·dir) / (A_per_raw·k_t)) clamped to ±16384, applied × A_per_raw·k_t·gear·dir;
-  feedback 13-bit rotor angle floor(φ·gear·dir/2π · 8192) mod 8192, unwrapped the shortest way (lockstep), and
-  round(ω·gear·dir/2π · 60) rpm clamped to int16, read back × 2π/8192 (or 2π/60) × dir/gear.
+  feedback 13-bit rotor angle floor(φ·gear·dir/2π · 8192 + noise) mod 8192, unwrapped the shortest way (lockstep),
+  and round(ω·gear·dir/2π · 60 + noise) rpm clamped to int16, read back × 2π/8192 (or 2π/60) × dir/gear.
 
-Noise (``hil.pos_noise_counts``, ``hil.vel_noise``; ODrive only, as the emulators) is drawn from one numpy generator
-for the batch, seeded with the candidates' seeds: the emulator's distribution, not its sequence.
+Noise (``hil.pos_noise_counts``, ``hil.vel_noise``), as both emulators add it before the quantisation: ODrive position
+noise in encoder counts, DJI angle noise in C620 angle counts and speed noise ×60 in rpm. Each candidate draws from
+its own generator seeded with its seed, in the emulators' order (``hil/noise.py``), after skipping the samples of
+the lockstep bring-up's feedbacks (``hil.plant_sim.lockstep_feedbacks_before_loop``): the very samples lockstep
+``omr hil`` adds, so a candidate's figures do not depend on the batch it runs in.
 """
 
 from __future__ import annotations
@@ -27,6 +30,8 @@ import numpy as np
 from drivers import dji
 from firmware_py.config import Config
 from firmware_py.model import WHEEL_ANGLES
+from hil import noise
+from hil.plant_sim import lockstep_feedbacks_before_loop
 from tools.batch.controller import shared
 
 TWO_PI = 2.0 * math.pi
@@ -115,9 +120,22 @@ class BatchPlant:
 
 
 class BatchDrives:
-    """The three drives of each candidate as the motor group sees them (one protocol per batch)."""
+    """The three drives of each candidate as the motor group sees them (one protocol per batch).
 
-    def __init__(self, cfgs: Sequence[Config], seed: Sequence[int] | None = None) -> None:
+    Parameters
+    ----------
+    cfgs : sequence of Config
+        The candidates (one protocol).
+    seed : sequence of int, optional
+        Per-candidate seeds of the drives' noise (default ``hil.seed``, as the emulators).
+    Ts : float, optional
+        Control period [s]: where the loop's first reading falls in the emulators' noise stream (default
+        ``sim.Ts``).
+    """
+
+    _NOISE_BLOCK = 1024  # feedbacks drawn at once per candidate
+
+    def __init__(self, cfgs: Sequence[Config], seed: Sequence[int] | None = None, Ts: float | None = None) -> None:
         self.protocol = str(shared(cfgs, "motors.protocol", lambda c: c.motors.protocol))
         K = len(cfgs)
         self.K = K
@@ -128,11 +146,11 @@ class BatchDrives:
         self.inv_scale = 1.0 / self.scale
         self.speed_scale = direc / gear  # wheel speed per motor speed
         self.rev_per_rad = gear * direc / TWO_PI  # emulators' _rev_per_rad
+        self.pos_noise = np.array([c.hil.pos_noise_counts for c in cfgs], float).reshape(K, 1)
+        self.vel_noise = np.array([c.hil.vel_noise for c in cfgs], float).reshape(K, 1)  # rev/s
+        self.noisy = bool((self.pos_noise > 0).any() or (self.vel_noise > 0).any())
         if self.protocol == "odrive":
             self.cpr = np.array([c.estimator.encoder_cpr for c in cfgs], float).reshape(K, 1)
-            self.pos_noise = np.array([c.hil.pos_noise_counts for c in cfgs], float).reshape(K, 1)
-            self.vel_noise = np.array([c.hil.vel_noise for c in cfgs], float).reshape(K, 1)
-            self.noisy = bool((self.pos_noise > 0).any() or (self.vel_noise > 0).any())
         else:
             kt = np.array([d.torque_constant for d in drv], float)  # type: ignore[attr-defined]
             A = dji.C620_FULL_SCALE_A / dji.C620_FULL_SCALE_RAW
@@ -141,9 +159,36 @@ class BatchDrives:
             self.wheel_Nm_per_raw = A * kt * self.scale
             self._count = np.zeros((K, 3), np.int64)
             self._prev_raw = np.full((K, 3), -1, np.int64)
-            self.noisy = False
-        seeds = list(seed) if seed is not None else [c.hil.seed for c in cfgs]
-        self._rng = np.random.default_rng(seeds)  # one stream for the batch, from every candidate's seed
+            self.vel_noise_rpm = 60.0 * self.vel_noise  # as the DJI emulator's
+        if self.noisy:
+            seeds = list(seed) if seed is not None else [c.hil.seed for c in cfgs]
+            if Ts is None:
+                Ts = float(shared(cfgs, "sim.Ts", lambda c: c.sim.Ts))  # type: ignore[arg-type]
+            self._gens = [noise.generator(int(s)) for s in seeds]
+            self._per_wheel = [noise.draws_per_feedback(float(p), float(v))
+                               for p, v in zip(self.pos_noise[:, 0], self.vel_noise[:, 0])]
+            skip = lockstep_feedbacks_before_loop(Ts)
+            for g, m in zip(self._gens, self._per_wheel):
+                g.standard_normal(skip * 3 * m)  # the bring-up's feedbacks
+            self._z = np.zeros((K, self._NOISE_BLOCK, 3, 2))  # [candidate, feedback, wheel, (angle, speed)]
+            self._zi = self._NOISE_BLOCK
+
+    def _next_noise(self) -> np.ndarray:
+        """Standard normal samples of the next feedback (K, 3, 2): angle, speed per wheel (0 where that is off)."""
+        B = self._NOISE_BLOCK
+        if self._zi == B:
+            for j, (g, m) in enumerate(zip(self._gens, self._per_wheel)):
+                if m == 0:
+                    continue
+                z = g.standard_normal(B * 3 * m).reshape(B, 3, m)  # per wheel: angle (if on), then speed (if on)
+                if self.pos_noise[j, 0] > 0.0:
+                    self._z[j, :, :, 0] = z[:, :, 0]
+                if self.vel_noise[j, 0] > 0.0:
+                    self._z[j, :, :, 1] = z[:, :, m - 1]
+            self._zi = 0
+        z = self._z[:, self._zi]
+        self._zi += 1
+        return z
 
     def applied(self, tau_wheel: np.ndarray) -> np.ndarray:
         """Wheel torques the plant receives for the commanded wheel torques (K, 3)."""
@@ -163,14 +208,21 @@ class BatchDrives:
             counts = phi * k * self.cpr
             vel = omega * k
             if self.noisy:
-                counts = counts + self.pos_noise * self._rng.standard_normal((self.K, 3))
-                vel = vel + self.vel_noise * self._rng.standard_normal((self.K, 3))
+                z = self._next_noise()
+                counts = counts + self.pos_noise * z[:, :, 0]
+                vel = vel + self.vel_noise * z[:, :, 1]
             pos = (np.rint(counts) / self.cpr).astype(np.float32).astype(float)
             vel32 = vel.astype(np.float32).astype(float)
             return pos * TWO_PI * self.speed_scale, vel32 * TWO_PI * self.speed_scale
         n = dji.ANGLE_COUNTS
-        raw = np.floor(phi * k * n).astype(np.int64) % n
-        rpm = np.clip(np.rint(omega * k * 60.0), -32767, 32767)
+        counts = phi * k * n
+        rpm = omega * k * 60.0
+        if self.noisy:
+            z = self._next_noise()
+            counts = counts + self.pos_noise * z[:, :, 0]
+            rpm = rpm + self.vel_noise_rpm * z[:, :, 1]
+        raw = np.floor(counts).astype(np.int64) % n
+        rpm = np.clip(np.rint(rpm), -32767, 32767)
         first = self._prev_raw < 0
         d = raw - self._prev_raw
         d = np.where(d > n // 2, d - n, np.where(d <= -(n // 2), d + n, d))
