@@ -89,10 +89,11 @@ def feedback_id(esc_id: int) -> int:
 def current_to_raw(
     current_A: float, full_scale_raw: int = C620_FULL_SCALE_RAW, full_scale_A: float = C620_FULL_SCALE_A
 ) -> int:
-    """Command value for ``current_A``, rounded and clamped to ±full_scale_raw (non-finite → 0)."""
+    """Command value for ``current_A``, rounded toward zero (never more current than asked) and clamped to
+    ±full_scale_raw (non-finite → 0)."""
     if not math.isfinite(current_A):
         return 0
-    raw = round(current_A * full_scale_raw / full_scale_A)
+    raw = int(current_A * full_scale_raw / full_scale_A)
     return max(-full_scale_raw, min(full_scale_raw, raw))
 
 
@@ -143,6 +144,24 @@ def _round(x: float) -> float:
     return x - math.remainder(x, 1.0)
 
 
+def _raw_toward_zero(t: float, raw_per_Nm: float, Nm_per_raw: float, lim: float) -> float:
+    """The command step for torque ``t`` (finite): the largest |r| ≤ ``lim`` with |r|·``Nm_per_raw`` ≤ |t| (in float
+    arithmetic, as :meth:`DJIProtocol.decode_command` reads it back), with the sign of ``t``; a float, no int object.
+
+    Rounding toward zero: the drive never gets more torque than was asked (rounding to nearest sent 1.0 N·m at the
+    supervisor's limit as 1.000122 N·m). ``t · raw_per_Nm`` is within a few ulp of the exact quotient, so its
+    integer part is the answer or off by one step either way; the two products check it.
+    """
+    a = t if t >= 0.0 else -t
+    x = a * raw_per_Nm
+    r = lim if x >= lim else x - math.fmod(x, 1.0)  # trunc(x), exact
+    if r * Nm_per_raw > a:
+        r -= 1.0
+    elif r < lim and (r + 1.0) * Nm_per_raw <= a:
+        r += 1.0
+    return r if t >= 0.0 else -r
+
+
 def _put_i16_be(buf: bytearray, offset: int, value: float) -> None:
     """Write the whole-number float ``value`` (−32768..32767) as a big-endian int16, as ``>h`` would."""
     if value < 0.0:
@@ -160,7 +179,9 @@ class DJIProtocol(MotorProtocol):
     full_scale_raw, full_scale_current_A : int, float
         The command scale: ±full_scale_raw ↔ ±full_scale_current_A (C620: 16384 ↔ 20 A). A command beyond the
         full scale is sent as the full scale (what the field can carry); the torque limit itself is the safety
-        supervisor's (see :class:`~drivers.protocol.MotorProtocol`).
+        supervisor's (see :class:`~drivers.protocol.MotorProtocol`). A torque is sent as the command step
+        rounded toward zero: the current commanded never exceeds the torque asked for (so a torque the
+        supervisor clamped to its limit is not sent above it).
     realtime_stamps : bool
         See :class:`~drivers.protocol.MotorProtocol`: the default of ``speed_aided_unwrap``.
     speed_aided_unwrap : bool or None
@@ -193,7 +214,8 @@ class DJIProtocol(MotorProtocol):
         self._A_per_raw = full_scale_current_A / full_scale_raw
         self._raw_limit = full_scale_raw  # the command field's range, not a torque limit
         self._tx: list[can.Message] = []
-        self._slots: list[tuple[bytearray, int, float]] = []  # (frame data, byte offset, raw per N·m)
+        self._slots: list[tuple[bytearray, int, float, float]] = []  # (frame data, byte offset, raw/N·m, N·m/raw)
+        self._Nm_per_raw: list[float] = []  # per wheel: motor torque of one command step
         self._index: dict[int, int] = {}
         self._torque_constant: list[float] = []
         self._rpm_limit: list[float] = []  # per wheel [rpm at the rotor], from WheelConfig.max_speed
@@ -216,13 +238,10 @@ class DJIProtocol(MotorProtocol):
             if cid not in frames:
                 frames[cid] = can.Message(arbitration_id=cid, is_extended_id=False, data=bytearray(8))
         self._tx = [frames[c] for c in sorted(frames, reverse=True)]  # 0x200 first
+        self._Nm_per_raw = [self._A_per_raw * w.torque_constant for w in wheels]  # type: ignore[operator]
         self._slots = [
-            (
-                frames[command_id(w.node_id)].data,
-                2 * command_slot(w.node_id),
-                1.0 / (self._A_per_raw * w.torque_constant),  # type: ignore[operator]
-            )
-            for w in wheels
+            (frames[command_id(w.node_id)].data, 2 * command_slot(w.node_id), 1.0 / q, q)
+            for w, q in zip(wheels, self._Nm_per_raw)
         ]
         self._torque_constant = [float(w.torque_constant) for w in wheels]  # type: ignore[arg-type]
         self._rpm_limit = [w.max_motor_speed / _RAD_S_PER_RPM for w in wheels]
@@ -247,13 +266,9 @@ class DJIProtocol(MotorProtocol):
         assert len(torques_motor_Nm) >= n
         i = 0
         while i < n:  # (floats and a while loop: nothing allocated)
-            data, offset, raw_per_Nm = slots[i]
+            data, offset, raw_per_Nm, Nm_per_raw = slots[i]
             t = torques_motor_Nm[i]
-            if math.isfinite(t):
-                x = t * raw_per_Nm
-                raw = lim if x >= lim else (-lim if x <= -lim else _round(x))
-            else:
-                raw = 0.0
+            raw = _raw_toward_zero(t, raw_per_Nm, Nm_per_raw, lim) if math.isfinite(t) else 0.0
             _put_i16_be(data, offset, raw)
             i += 1
         return self._tx
@@ -366,6 +381,6 @@ class DJIProtocol(MotorProtocol):
         raw = _COMMAND.unpack_from(msg.data)
         mask = 0
         for i, w in wheels:
-            out_motor_Nm[i] = raw[command_slot(w.node_id)] * self._A_per_raw * self._torque_constant[i]
+            out_motor_Nm[i] = raw[command_slot(w.node_id)] * self._Nm_per_raw[i]
             mask |= 1 << i
         return mask

@@ -20,6 +20,7 @@ DBC is the oracle in the tests, never used here. :class:`ODriveProtocol` is the 
 
 from __future__ import annotations
 
+import array
 import math
 import struct
 from collections.abc import Sequence
@@ -156,6 +157,36 @@ _FLOAT_FLOAT = struct.Struct("<ff")  # Get_Encoder_Estimates
 _HEARTBEAT = struct.Struct("<IBBBB")  # axis_error, axis_state, motor flag, encoder flag, ctrl flag | traj<<7
 
 
+#: float32 spacing at x [a normal float32, as a double] per double spacing (24 vs 53 significant bits)
+_F32_ULP_PER_F64_ULP = 2.0**29
+#: float32 spacing below the smallest normal float32 (subnormals)
+_F32_SUBNORMAL_ULP = 2.0**-149
+_F32_MIN_NORMAL = 2.0**-126
+
+
+def float32_toward_zero(t: float, scratch: array.array) -> float:
+    """The float32 nearest ``t`` toward zero (|result| ≤ |t|), as a double; ``t`` finite, |t| ≤ FLOAT32_MAX.
+
+    A torque packed as float32 rounds to nearest, up to ½ float32 ulp (3e-8 relative) above what was asked;
+    rounded toward zero, the drive never gets more than the supervisor allowed. ``scratch``: a one-element
+    ``array('f')`` (its item assignment is the C cast, round to nearest; reading it back makes only a float).
+    """
+    scratch[0] = t
+    f = scratch[0]
+    if (f <= t) if t >= 0.0 else (f >= t):
+        return f
+    # f is one float32 step beyond t: the float32 before it (towards zero)
+    a = f if f >= 0.0 else -f
+    step = math.ulp(a) * _F32_ULP_PER_F64_ULP if a > _F32_MIN_NORMAL else _F32_SUBNORMAL_ULP
+    # a − step/2 is the float32 before a where a is a power of two (the spacing halves below it), else a tie
+    # between that float32 and a (round to even picks either); a − step is the one before a in the other case
+    scratch[0] = a - 0.5 * step
+    g = scratch[0]
+    if g >= a:
+        g = a - step
+    return g if t >= 0.0 else -g
+
+
 def arbitration_id(node_id: int, cmd: int) -> int:
     """CANSimple id: node_id << 5 | cmd."""
     assert 0 <= node_id <= MAX_NODE_ID and 0 <= cmd <= CMD_MASK
@@ -264,9 +295,11 @@ def message(node_id: int, cmd: int, data: bytes | bytearray = b"") -> can.Messag
 class ODriveProtocol(MotorProtocol):
     """Three ODrive axes in torque control over CANSimple.
 
-    The codec keeps a torque command encodable as a float32 (non-finite → 0, magnitude ≤ FLOAT32_MAX); the
-    torque limit itself is the safety supervisor's (see :class:`~drivers.protocol.MotorProtocol`), and the
-    ODrive applies its own ``motor.config.torque_lim`` / ``current_lim`` as well.
+    The codec keeps a torque command encodable as a float32 (non-finite → 0, magnitude ≤ FLOAT32_MAX) and
+    rounds it to float32 toward zero (:func:`float32_toward_zero`: the torque sent never exceeds the torque
+    asked for, so a torque the supervisor clamped to its limit is not sent above it); the torque limit itself
+    is the safety supervisor's (see :class:`~drivers.protocol.MotorProtocol`), and the ODrive applies its own
+    ``motor.config.torque_lim`` / ``current_lim`` as well.
 
     Parameters
     ----------
@@ -287,6 +320,7 @@ class ODriveProtocol(MotorProtocol):
         self._encoder_index: dict[int, int] = {}
         self._heartbeat_index: dict[int, int] = {}
         self._vel_limit: list[float] = []  # per wheel [rev/s at the motor], from WheelConfig.max_speed
+        self._f32 = array.array("f", [0.0])  # float32_toward_zero's scratch
 
     def _configure(self, wheels: tuple[WheelConfig, ...]) -> None:
         self._tx = [message(w.node_id, SET_INPUT_TORQUE, bytearray(8)) for w in wheels]
@@ -309,7 +343,7 @@ class ODriveProtocol(MotorProtocol):
                 t = lim
             elif t < -lim:
                 t = -lim
-            _FLOAT_PAD.pack_into(data[i], 0, t)
+            _FLOAT_PAD.pack_into(data[i], 0, float32_toward_zero(t, self._f32))  # exact: a float32 already
             i += 1
         return self._tx
 

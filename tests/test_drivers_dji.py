@@ -231,3 +231,50 @@ def test_cycle_path_does_not_allocate() -> None:
     after = tracemalloc.get_traced_memory()[0]
     tracemalloc.stop()
     assert after - before < 512, f"{after - before} bytes retained over 1000 cycles"
+
+
+# --------------------------------------------------------------------------------------------------
+# the codec never sends more than it was asked (rounding toward zero)
+# --------------------------------------------------------------------------------------------------
+
+
+def test_torque_at_the_limit_is_not_sent_above_it() -> None:
+    """An M3508 wheel at the supervisor's 1.0 N·m: 1.0 / 19.2 N·m at the rotor = 3.3333 A = 2730.67 steps. Rounded to
+    nearest that went out as 2731 steps = 1.000122 N·m at the wheel; toward zero it is 2730 = 0.999756 N·m."""
+    w = dji.m3508_wheel(1)
+    p = get_protocol("dji")
+    p.configure([w, dji.m3508_wheel(2), dji.m3508_wheel(3)])
+    tau_motor = 1.0 / w.torque_scale  # what the motor group sends for 1.0 N·m at the wheel
+    raw = dji.decode_command(p.torque_messages([tau_motor, -tau_motor, 0.0])[0].data)
+    assert raw == (2730, -2730, 0, 0)
+    A = dji.C620_FULL_SCALE_A / dji.C620_FULL_SCALE_RAW
+    wheel = raw[0] * A * w.torque_constant * w.torque_scale  # type: ignore[operator]
+    assert wheel == pytest.approx(0.999756, abs=1e-6) and wheel <= 1.0
+
+
+@settings(max_examples=300, deadline=None)
+@given(
+    t=st.one_of(st.floats(-2.0, 2.0), st.integers(-20000, 20000).map(lambda k: k * 0.02 * 20.0 / 16384)),
+    kt=st.sampled_from([KT, dji.M3508_OUTPUT_TORQUE_CONSTANT / dji.M3508_GEAR_RATIO, 0.0137]),
+)
+def test_command_never_exceeds_the_torque_asked(t: float, kt: float) -> None:
+    """|sent| ≤ |asked| exactly, as the codec's own decode_command reads the frame back, and tight: one step more
+    would exceed it (unless at the ±16384 full scale). The second strategy hits whole steps of KT exactly."""
+    p = get_protocol("dji")
+    p.configure([WheelConfig(i, torque_constant=kt) for i in (1, 2, 3)])
+    msg = p.torque_messages([t, -t, 0.0])[0]
+    out = [0.0, 0.0, 0.0]
+    p.decode_command(msg, out)
+    step = dji.C620_FULL_SCALE_A / dji.C620_FULL_SCALE_RAW * kt
+    raw = dji.decode_command(msg.data)
+    for sent, asked, r in ((out[0], t, raw[0]), (out[1], -t, raw[1])):
+        assert abs(sent) <= abs(asked)
+        assert sent == 0.0 or math.copysign(1.0, sent) == math.copysign(1.0, asked)
+        if abs(r) < dji.C620_FULL_SCALE_RAW:
+            assert (abs(r) + 1) * step > abs(asked)
+
+
+def test_current_to_raw_rounds_toward_zero() -> None:
+    # 2.5 A · 16384/20 = 2048 exactly; 2.4999 A = 2047.92 → 2047 (not 2048); −2.4999 → −2047
+    assert dji.current_to_raw(2.5) == 2048
+    assert dji.current_to_raw(2.4999) == 2047 and dji.current_to_raw(-2.4999) == -2047

@@ -394,3 +394,43 @@ def test_cycle_path_does_not_allocate() -> None:
     after = tracemalloc.get_traced_memory()[0]
     tracemalloc.stop()
     assert after - before < 512, f"{after - before} bytes retained over 1000 cycles"
+
+
+# --------------------------------------------------------------------------------------------------
+# the codec never sends more than it was asked (float32 toward zero)
+# --------------------------------------------------------------------------------------------------
+
+
+def _f32_toward_zero_reference(t: float) -> float:
+    """numpy's float32 nearest, stepped one float32 towards zero where it landed beyond t."""
+    import numpy as np
+
+    f = np.float32(t)
+    if abs(float(f)) > abs(t):
+        f = np.nextafter(f, np.float32(0.0))
+    return float(f)
+
+
+@settings(max_examples=500, deadline=None)
+@given(t=st.one_of(st.floats(-1e3, 1e3), st.floats(allow_nan=False, allow_infinity=False, min_value=-od.FLOAT32_MAX,
+                                                     max_value=od.FLOAT32_MAX), f32))
+def test_torque_is_float32_toward_zero(t: float) -> None:
+    """|sent| ≤ |asked| exactly and the sent value is the float32 next to it toward zero (a float32 goes unchanged,
+    so the cantools comparison above still holds). Rounded to nearest, 0.1 went out as 0.10000000149."""
+    p = get_protocol("odrive")
+    p.configure(_wheels())
+    msgs = p.torque_messages([t, -t, 0.0])
+    sent = [od.decode_input_torque(m.data) for m in msgs]
+    assert abs(sent[0]) <= abs(t) and abs(sent[1]) <= abs(t)
+    assert sent[0] == _f32_toward_zero_reference(t) and sent[1] == -sent[0]
+
+
+def test_torque_float32_examples() -> None:
+    p = get_protocol("odrive")
+    p.configure(_wheels())
+    # 0.1 → float32 0.099999994 (nearest is 0.10000000149 > 0.1); 1.0 is a float32: unchanged;
+    # 1 + 2⁻³⁰ → 1.0 (nearest also 1.0); 2⁻¹⁴⁹·1.5 (between subnormals) → 2⁻¹⁴⁹
+    got = [od.decode_input_torque(m.data) for m in p.torque_messages([0.1, 1.0, 1.0 + 2.0**-30])]
+    assert got == [0.09999999403953552, 1.0, 1.0]
+    got = [od.decode_input_torque(m.data) for m in p.torque_messages([1.5 * 2.0**-149, -0.1, 2.0**-126 * (1 - 1e-9)])]
+    assert got == [2.0**-149, -0.09999999403953552, 2.0**-126 - 2.0**-149]

@@ -396,6 +396,43 @@ def test_dji_cyclic_rate(pair: tuple[can.BusABC, can.BusABC]) -> None:
     assert n == 1500  # 500 ms at 1 kHz × 3 ESCs
 
 
+@pytest.mark.parametrize("protocol", ["odrive", "dji"])
+def test_wheel_torque_applied_never_exceeds_the_command(pair: tuple[can.BusABC, can.BusABC], protocol: str) -> None:
+    """Motor group → codec → frame → emulated drive: the wheel torque the drive applies is never above the wheel
+    torque commanded (the supervisor's limit holds on the bus). Up to the motor group's own double rounding
+    (τ · 1/(gear·dir), then × gear·dir: 4 double ulps); rounding to nearest was 1.2e-4 over on DJI (a whole
+    command step) and up to 3e-8 (½ float32 ulp) on ODrive."""
+    import random
+
+    from drivers.motor_group import MotorGroup
+    from drivers.protocol import get_protocol
+
+    bus, probe = pair
+    plant = FakePlant()
+    wheels = ODRIVE_WHEELS if protocol == "odrive" else [dji.m3508_wheel(1), dji.m3508_wheel(2, -1),
+                                                          WheelConfig(3, 1.0, 1, KT)]
+    if protocol == "odrive":
+        emu: ODriveEmulator | DJIEmulator = ODriveEmulator(bus, plant, wheels, encoder_rate_hz=0, heartbeat_rate_hz=0)
+        _closed_loop(emu)
+    else:
+        emu = DJIEmulator(bus, plant, wheels, feedback_rate_hz=0)
+    group = MotorGroup(probe, get_protocol(protocol), wheels)
+    rng = random.Random(3)
+    cases = [(1.0, -1.0, 1.0), (-1.0, 1.0, -1.0), (0.1, 0.3, 0.7)]
+    cases += [tuple(rng.uniform(-1.0, 1.0) for _ in range(3)) for _ in range(2000)]
+    for tau in cases:
+        group.send_torques(tau)
+        for m in _drain(bus):
+            emu.handle(m, 0.0)
+        for asked, applied in zip(tau, plant.torques, strict=True):
+            assert abs(applied) <= abs(asked) * (1.0 + 4 * 2.0**-53), (tau, plant.torques)
+    if protocol == "dji":  # at the 1.0 N·m limit an M3508 wheel gets 2730 steps, 0.999756 N·m
+        group.send_torques((1.0, 1.0, 1.0))
+        for m in _drain(bus):
+            emu.handle(m, 0.0)
+        assert plant.torques[0] == pytest.approx(0.999756, abs=1e-6)
+
+
 # --------------------------------------------------------------------------------------------------
 # registry, wiring errors
 # --------------------------------------------------------------------------------------------------

@@ -6,10 +6,11 @@ The plant integrates eq. 5–6 with each candidate's *true* parameters and distu
 
 What the drives do to the signals, per protocol (the emulators' and codecs' arithmetic):
 
-* ODrive: torque command float32(τ / (gear·dir)) [N·m motor], applied × gear·dir; feedback position
+* ODrive: torque command float32(τ / (gear·dir)) rounded toward zero [N·m motor], applied × gear·dir; feedback position
   round(φ·gear·dir/2π · cpr + noise)/cpr and velocity ω·gear·dir/2π + noise [rev, rev/s] as float32, read back
   × 2π × dir/gear;
-* DJI C620: current command round(τ/(gear·dir) / (A_per_raw·k_t)) clamped to ±16384, applied × A_per_raw·k_t·gear·dir;
+* DJI C620: current command τ/(gear·dir) / (A_per_raw·k_t) rounded toward zero, clamped to ±16384, applied
+  × A_per_raw·k_t·gear·dir;
   feedback 13-bit rotor angle floor(φ·gear·dir/2π · 8192 + noise) mod 8192, unwrapped the shortest way (lockstep),
   and round(ω·gear·dir/2π · 60 + noise) rpm clamped to int16, read back × 2π/8192 (or 2π/60) × dir/gear.
 
@@ -154,7 +155,8 @@ class BatchDrives:
         else:
             kt = np.array([d.torque_constant for d in drv], float)  # type: ignore[attr-defined]
             A = dji.C620_FULL_SCALE_A / dji.C620_FULL_SCALE_RAW
-            self.raw_per_Nm = 1.0 / (A * kt)
+            self.Nm_per_raw = A * kt  # motor torque of one command step (DJIProtocol._Nm_per_raw)
+            self.raw_per_Nm = 1.0 / self.Nm_per_raw
             self.raw_limit = min(dji.C620_FULL_SCALE_RAW, round(dji.C620_FULL_SCALE_A / A))
             self.wheel_Nm_per_raw = A * kt * self.scale
             self._count = np.zeros((K, 3), np.int64)
@@ -194,11 +196,19 @@ class BatchDrives:
         """Wheel torques the plant receives for the commanded wheel torques (K, 3)."""
         tm = tau_wheel * self.inv_scale
         tm = np.where(np.isfinite(tm), tm, 0.0)
-        if self.protocol == "odrive":
-            return tm.astype(np.float32).astype(float) * self.scale
-        x = tm * self.raw_per_Nm
-        lim = self.raw_limit
-        raw = np.where(x >= lim, lim, np.where(x <= -lim, -lim, np.rint(x)))
+        if self.protocol == "odrive":  # float32 toward zero (drivers/odrive.py float32_toward_zero)
+            f = tm.astype(np.float32)
+            up = np.abs(f.astype(float)) > np.abs(tm)
+            f = np.where(up, np.nextafter(f, np.float32(0.0)), f)
+            return f.astype(float) * self.scale
+        # the command step toward zero (drivers/dji.py _raw_toward_zero)
+        a = np.abs(tm)
+        x = a * self.raw_per_Nm
+        lim = float(self.raw_limit)
+        q = self.Nm_per_raw
+        r = np.where(x >= lim, lim, np.trunc(np.minimum(x, lim)))
+        r = np.where(r * q > a, r - 1.0, np.where((r < lim) & ((r + 1.0) * q <= a), r + 1.0, r))
+        raw = np.where(tm >= 0.0, r, -r)
         return raw * self.wheel_Nm_per_raw
 
     def feedback(self, phi: np.ndarray, omega: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
