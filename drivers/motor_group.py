@@ -19,7 +19,10 @@ from drivers.wheel import WheelConfig, WheelFeedback
 
 
 def bus_filters_in_kernel(bus: can.BusABC) -> bool:
-    """True if ``bus.set_filters`` reaches the kernel or hardware (python-can otherwise filters in software)."""
+    """True if ``bus.set_filters`` reaches the kernel or hardware (python-can otherwise filters in software).
+
+    A bus that wraps another (``bus.wrapped``: the run's CAN log, firmware_py/buslog.py) filters as that one."""
+    bus = getattr(bus, "wrapped", bus)
     return type(bus)._apply_filters is not BusABC._apply_filters
 
 

@@ -43,6 +43,7 @@ from firmware_py.estimator import StateEstimator, WheelStateEstimator, quantisat
 from firmware_py.loop import ControlLoop, LoopResult
 from firmware_py.metrics import write_metrics, write_trace
 from firmware_py.outputs import robot_outputs
+from firmware_py.resources import frame_log_capacity
 from firmware_py.results import clear_outputs
 from firmware_py.safety import SafetySupervisor, install_signal_handlers
 from firmware_py.status import LoopStatus, StatusLine
@@ -303,13 +304,15 @@ def run_robot(
     say = report or (lambda line: print(line, file=sys.stderr))
     with contextlib.ExitStack() as stack:
         bus = stack.enter_context(open_robot_bus(cfg))
-        runtime = Runtime(cfg, bus, controller, realtime=True)
-        name = runtime.controller.name
-        folder = out / name
+        ctrl = make_controller(controller, cfg) if isinstance(controller, str) else controller
+        folder = out / ctrl.name
         folder.mkdir(parents=True, exist_ok=True)
         log_path = folder / "can.blf"
-        can_log = stack.enter_context(BusLog(cfg.bus.interface, cfg.bus.channel, log_path, cfg.bus.bitrate,
-                                             **bus_options(cfg)))
+        # the log from the run's own bus (no second handle): every frame sent and read (firmware_py/buslog.py);
+        # the ring holds a run's frames both ways (3.5 per cycle each way), beyond it a background writer starts
+        can_log = stack.enter_context(BusLog(bus, log_path, frame_log_capacity(2 * round(duration / cfg.sim.Ts))))
+        runtime = Runtime(cfg, can_log.bus, ctrl, realtime=True)
+        name = runtime.controller.name
         with runtime.session():
             for line in runtime.realtime_report:
                 say(line)

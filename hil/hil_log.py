@@ -2,7 +2,8 @@
 
 * the in-process bus (``hil.virtual_bus: inproc``): :class:`~hil.inproc_bus.FrameLog` — every sender records its
   frames in a preallocated ring, written to the log when the run ends (no third bus, no notifier thread);
-* python-can's virtual bus: :class:`firmware_py.buslog.BusLog` (a third bus and a notifier thread, as the robot);
+* python-can's virtual bus: :class:`firmware_py.buslog.BusLog`, as the robot: the loop's own bus records every
+  frame it sends and reads (no third bus, no notifier thread);
 * across processes (socketcand, socketcan): the plant's process writes it (``omr plant --can-log``), so the
   loop's process has no logging thread; here only whether it is there once the plant has ended.
 
@@ -15,6 +16,8 @@ from __future__ import annotations
 from pathlib import Path
 from types import TracebackType
 from typing import Any
+
+import can
 
 from drivers.canlog import open_can_log
 from firmware_py.config import Config
@@ -68,12 +71,17 @@ class PlantProcessLog(_Stoppable):
 
 
 def open_hil_log(cfg: Config, channel: str, path: Path, in_process: bool, bus_kw: dict[str, Any],
-                 cycles: int) -> Any:
-    """The CAN log of a HIL run (a context manager with ``stop() -> error or None``)."""
+                 cycles: int, robot_bus: can.BusABC | None = None) -> Any:
+    """The CAN log of a HIL run (a context manager with ``stop() -> error or None``).
+
+    On python-can's virtual bus it is the robot's own log (:class:`firmware_py.buslog.BusLog`): the runtime must
+    then run on its ``bus`` attribute, ``robot_bus`` wrapped."""
     if not in_process:
         return PlantProcessLog(path)
     if cfg.hil.virtual_bus == "inproc":
         return InProcessLog(channel, path, frame_log_capacity(cycles))
     from firmware_py.buslog import BusLog
 
-    return BusLog("virtual", channel, path, None, **bus_kw)
+    assert robot_bus is not None
+    return BusLog(robot_bus, path, frame_log_capacity(2 * cycles),
+                  stamp_sent=bool(bus_kw.get("preserve_timestamps")))

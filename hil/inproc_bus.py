@@ -22,20 +22,14 @@ their own buses concurrently. ``recv`` with a timeout polls (0.1 ms sleeps): the
 
 from __future__ import annotations
 
-import contextlib
-import heapq
-import os
 import threading
 import time
 from collections import deque
-from collections.abc import Iterator
 from typing import Any
 
 import can
-import numpy as np
 
-#: flag bits of a recorded frame
-_EXT, _RTR, _ERR, _FD, _BRS, _ESI = 1, 2, 4, 8, 16, 32
+from firmware_py.framelog import FrameRing, RingWriter
 
 _lock = threading.Lock()
 _channels: dict[str, _Channel] = {}
@@ -99,11 +93,11 @@ class InProcessBus(can.BusABC):
         self._time = time.time
         super().__init__(channel=channel, **kwargs)
         self._closed = False
-        self._log_ring: _SenderLog | None = None
+        self._log_ring: FrameRing | None = None
         with _lock:
             self._ch.buses = (*self._ch.buses, self)
             if self._ch.log is not None:
-                self._log_ring = self._ch.log._ring()
+                self._log_ring = self._ch.log.ring()
 
     # ---- python-can interface ------------------------------------------------------------------------
 
@@ -125,7 +119,7 @@ class InProcessBus(can.BusABC):
             log = self._ch.log
             if log is not None:
                 ring.record(msg, ts, log.next_seq())
-                if ring.written - ring.read > ring.half:
+                if ring.written - ring.read > ring.half:  # (not ring.filling: a property call per frame)
                     log.half_full()
 
     def _deliver(self, msg: can.Message, ts: float, channel: str) -> None:
@@ -220,90 +214,17 @@ class InProcessBus(can.BusABC):
         return len(self._rx)
 
 
-class _SenderLog:
-    """The frames one bus sent, in a preallocated ring (one producer: that bus's sending thread).
-
-    Indexed by (block, frame within the block) and counted in floats, so :meth:`record` makes no object.
-    """
-
-    def __init__(self, capacity: int) -> None:
-        nb = max(1, -(-int(capacity) // 256))
-        self.capacity = nb * 256
-        self._ts = np.zeros((nb, 256))
-        self._seq = np.zeros((nb, 256))
-        self._id = np.zeros((nb, 256), dtype=np.int64)
-        self._flags = np.zeros((nb, 256), dtype=np.uint8)
-        self._dlc = np.zeros((nb, 256), dtype=np.uint8)
-        self._len = np.zeros((nb, 256), dtype=np.uint8)
-        self._data = np.zeros((nb, 256 * 8), dtype=np.uint8)
-        self._blocks = [memoryview(self._data[b]) for b in range(nb)]
-        self._starts = [8 * j for j in range(256)]
-        self._ends = [8 * (j + 1) for j in range(256)]
-        self._next = [*range(1, nb), 0]
-        self._b = 0
-        self._j = 0
-        self.written = 0.0  # frames recorded (floats: exact to 2⁵³, no int objects)
-        self.read = 0.0  # frames taken by the writer
-        self.dropped = 0.0
-        self._cap = float(self.capacity)
-        self.half = 0.75 * self._cap  # (the writer thread starts at three quarters)
-
-    def record(self, msg: can.Message, ts: float, seq: float) -> None:
-        if self.written - self.read >= self._cap:
-            self.dropped += 1.0
-            return
-        b, j = self._b, self._j
-        self._ts[b, j] = ts
-        self._seq[b, j] = seq
-        self._id[b, j] = msg.arbitration_id
-        f = 0
-        if msg.is_extended_id:
-            f |= _EXT
-        if msg.is_remote_frame:
-            f |= _RTR
-        if msg.is_error_frame:
-            f |= _ERR
-        if msg.is_fd:
-            f |= _FD
-        self._flags[b, j] = f
-        self._dlc[b, j] = msg.dlc
-        data = msg.data
-        n = len(data)
-        if n == 8:
-            self._blocks[b][self._starts[j] : self._ends[j]] = data
-        elif 0 < n < 8:
-            a = self._starts[j]
-            self._blocks[b][a : a + n] = data
-        self._len[b, j] = n if n < 8 else 8
-        j += 1
-        if j == 256:
-            j = 0
-            self._b = self._next[b]
-        self._j = j
-        self.written += 1.0  # last: a concurrent reader sees only complete frames
-
-    def take(self) -> Iterator[tuple[float, float, int, int, int, bytes]]:
-        """The frames recorded since the last take, oldest first (writer side; allocates as it goes)."""
-        end, start = int(self.written), int(self.read)
-        for k in range(start, end):
-            pos = k % self.capacity
-            b, j = divmod(pos, 256)
-            ln = int(self._len[b, j])
-            yield (float(self._seq[b, j]), float(self._ts[b, j]), int(self._id[b, j]), int(self._flags[b, j]),
-                   int(self._dlc[b, j]), bytes(self._data[b, 8 * j : 8 * j + ln]))
-            self.read = float(k + 1)
-
-
-class FrameLog:
+class FrameLog(RingWriter):
     """Every frame sent on one in-process channel, recorded as it is sent, written out later.
 
-    Each bus on the channel records what it sends into a preallocated ring of its own (a few array stores,
-    nothing allocated, no lock: one sending thread per bus). Frames reach ``listener`` (a python-can log
-    writer) in send order from :meth:`flush`: at :meth:`close`, and — once a ring is three quarters full (a
-    long run) — from a background thread started then, at normal priority. A ring sized for the run
-    (:func:`firmware_py.resources.frame_log_capacity`) means no logging thread at all: the log is written after
-    the loop has ended.
-    A frame that finds its ring full is counted in :attr:`dropped`; the sender never blocks.
+    Each bus on the channel records what it sends into a preallocated ring of its own
+    (:class:`firmware_py.framelog.FrameRing`: a few array stores, nothing allocated, no lock: one sending thread
+    per bus). Frames reach ``listener`` (a python-can log writer) in send order from :meth:`flush`: at
+    :meth:`close`, and — once a ring is three quarters full (a long run) — from a background thread started
+    then, at normal priority (:class:`firmware_py.framelog.RingWriter`, the robot's bus log's writer too). A ring
+    sized for the run (:func:`firmware_py.resources.frame_log_capacity`) means no logging thread at all: the log
+    is written after the loop has ended. A frame that finds its ring full is counted in :attr:`dropped`; the
+    sender never blocks.
 
     Parameters
     ----------
@@ -316,74 +237,19 @@ class FrameLog:
     """
 
     def __init__(self, channel: str, listener: can.Listener, capacity: int = 1 << 18) -> None:
-        if capacity < 2:
-            raise ValueError(f"capacity must be ≥ 2, got {capacity}")
-        self.listener = listener
-        self.capacity = int(capacity)
-        self.written = 0
-        self._rings: list[_SenderLog] = []
-        self._seq = 0.0
-        self._flush_lock = threading.Lock()
-        self._closed = False
-        self._thread: threading.Thread | None = None
+        super().__init__(listener, capacity)
         self._ch = _channel(str(channel))
         with _lock:
             if self._ch.log is not None:
                 raise RuntimeError(f"channel {channel!r} already has a frame log")
             self._ch.log = self
             for bus in self._ch.buses:
-                bus._log_ring = self._ring()
-
-    def _ring(self) -> _SenderLog:
-        r = _SenderLog(self.capacity)
-        self._rings.append(r)
-        return r
-
-    def next_seq(self) -> float:
-        self._seq += 1.0
-        return self._seq
-
-    @property
-    def dropped(self) -> int:
-        """Frames not logged because a ring was full."""
-        return int(sum(r.dropped for r in self._rings))
-
-    def half_full(self) -> None:
-        """A ring is half full: write from a background thread from now on (called by the bus, once)."""
-        if self._thread is None and not self._closed:
-            self._thread = threading.Thread(target=self._drain, name="can-log", daemon=True)
-            self._thread.start()
-
-    def flush(self) -> int:
-        """Write every frame recorded so far to the listener, in send order; returns how many."""
-        with self._flush_lock:
-            n = 0
-            # each ring is in its sender's order; merged by the channel-wide send counter (then time), streamed
-            for _seq, ts, arb, flags, dlc, data in heapq.merge(*(r.take() for r in self._rings)):
-                self.listener.on_message_received(can.Message(
-                    timestamp=ts, arbitration_id=arb, is_extended_id=bool(flags & _EXT),
-                    is_remote_frame=bool(flags & _RTR), is_error_frame=bool(flags & _ERR), is_fd=bool(flags & _FD),
-                    dlc=dlc, data=data, check=False))
-                n += 1
-            self.written += n
-            return n
-
-    def _drain(self) -> None:
-        # started from the loop's or the plant's thread, it would inherit their SCHED_FIFO and CPU: a writer at
-        # real-time priority would take the CPU from the emulated drives for as long as a flush lasts
-        with contextlib.suppress(OSError, AttributeError):
-            os.sched_setscheduler(0, os.SCHED_OTHER, os.sched_param(0))
-        with contextlib.suppress(OSError, AttributeError):
-            os.sched_setaffinity(0, range(os.cpu_count() or 1))
-        while not self._closed:
-            self.flush()
-            time.sleep(0.25)
+                bus._log_ring = self.ring()
 
     def close(self) -> None:
         """Detach from the channel, write what is left, stop the listener (idempotent)."""
-        if self._closed:
+        if self.closed:
             return
-        self._closed = True
         with _lock:
             if self._ch.log is self:
                 self._ch.log = None
@@ -391,10 +257,7 @@ class FrameLog:
                     bus._log_ring = None
             if not self._ch.buses:
                 _channels.pop(self._ch.name, None)
-        if self._thread is not None:
-            self._thread.join(timeout=5.0)
-        self.flush()
-        self.listener.stop()
+        super().close()
 
 
 # --------------------------------------------------------------------------------------------------

@@ -12,8 +12,9 @@ supervisor, stop sequence, signals); where the plant runs depends on the bus (:d
 
 The CAN log (python-can's writers, the format by suffix, complete or absent): on the in-process bus every sender
 records its frames in a ring, written when the run ends (no third bus, no notifier thread beside the loop);
-across processes the plant's process writes it (``omr plant --can-log``); python-can's virtual bus keeps the
-third bus of firmware_py/buslog.py. The figures are the CLI's to draw (this module imports nothing of ``tools``).
+across processes the plant's process writes it (``omr plant --can-log``); on python-can's virtual bus the loop's
+own bus records what it sends and reads, as on the robot (firmware_py/buslog.py). The figures are the CLI's to
+draw (this module imports nothing of ``tools``).
 """
 
 from __future__ import annotations
@@ -136,7 +137,8 @@ def run_hil(cfg: Config, o: HILOptions) -> tuple[dict[str, Any], int]:
             robot_bus = stack.enter_context(open_bus(cfg.bus.interface, channel, cfg.bus.bitrate, **bus_kw))
         log_path = out / f"can.{o.log_format}"
         can_log = stack.enter_context(open_hil_log(cfg, channel, log_path, in_process, bus_kw,
-                                                   round(duration / cfg.sim.Ts)))
+                                                   round(duration / cfg.sim.Ts), robot_bus))
+        robot_bus = getattr(can_log, "bus", robot_bus)  # python-can's virtual bus: the log is the robot's own
 
         plant: PlantSimulator | None = None
         proc: subprocess.Popen[bytes] | None = None

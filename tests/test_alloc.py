@@ -28,9 +28,11 @@ import pytest
 
 from drivers.motor_group import MotorGroup
 from drivers.protocol import get_protocol
+from firmware_py.buslog import LoggedBus
 from firmware_py.config import load_config
 from firmware_py.controllers import make_controller
 from firmware_py.drives import wheel_configs
+from firmware_py.framelog import RingWriter
 from firmware_py.loop import ControlLoop
 from firmware_py.runtime import make_estimator
 from firmware_py.safety import SafetySupervisor
@@ -78,7 +80,8 @@ class CycleProbe:
             tracemalloc.reset_peak()
 
 
-def build_loop(protocol: str, controller: str, with_log: bool) -> tuple[ControlLoop, CycleProbe, list]:
+def build_loop(protocol: str, controller: str, with_log: bool, robot_log: bool = False
+               ) -> tuple[ControlLoop, CycleProbe, list]:
     cfg = load_config()
     cfg = replace(cfg, motors=replace(cfg.motors, protocol=protocol), loop=replace(cfg.loop, telemetry_rows=2000))
     if controller != "blf-dsc":
@@ -89,6 +92,10 @@ def build_loop(protocol: str, controller: str, with_log: bool) -> tuple[ControlL
     robot_bus = InProcessBus(channel, preserve_timestamps=True)
     plant_bus = InProcessBus(channel, preserve_timestamps=True)
     log = FrameLog(channel, _NullListener()) if with_log else None
+    robot_writer = None
+    if robot_log:  # the robot's own log (firmware_py/buslog.py): every frame sent and read, on the loop's bus
+        robot_writer = RingWriter(_NullListener(), capacity=1 << 16)
+        robot_bus = LoggedBus(robot_bus, robot_writer, stamp_sent=True)
     plant = PlantSimulator(cfg, plant_bus, protocol, lockstep=True)
     group = MotorGroup(robot_bus, get_protocol(protocol), wheel_configs(cfg))
     group.startup()
@@ -102,7 +109,7 @@ def build_loop(protocol: str, controller: str, with_log: bool) -> tuple[ControlL
     probe = CycleProbe(plant.lockstep_cycle, MEASURED)
     loop = ControlLoop(cfg, make_controller(controller, cfg), group, make_estimator(cfg), safety, "lockstep",
                        after_send=probe)
-    return loop, probe, [robot_bus, plant_bus, log]
+    return loop, probe, [robot_bus, plant_bus, log, robot_writer]
 
 
 def run_counted(loop: ControlLoop, probe: CycleProbe) -> None:
@@ -140,13 +147,17 @@ def describe(probe: CycleProbe) -> str:
 @pytest.mark.parametrize(("protocol", "controller"), [("odrive", "blf-dsc"), ("dji", "blf-dsc"),
                                                       ("odrive", "quadratic-dsc"), ("dji", "pd")])
 def test_control_loop_cycle_allocates_nothing(protocol: str, controller: str) -> None:
-    loop, probe, closers = build_loop(protocol, controller, with_log=protocol == "odrive")
+    # ODrive with the in-process channel's frame log, DJI with the robot's log on its own bus
+    loop, probe, closers = build_loop(protocol, controller, with_log=protocol == "odrive",
+                                      robot_log=protocol == "dji")
     try:
         run_counted(loop, probe)
     finally:
         for c in closers:
             if c is not None:
-                (c.close if isinstance(c, FrameLog) else c.shutdown)()
+                (c.close if isinstance(c, RingWriter) else c.shutdown)()
+        if protocol == "dji":  # the robot's log really recorded the cycles (sent and read)
+            assert closers[3].written >= 2 * MEASURED
     # every cycle after the warm-up: 0 bytes allocated (transiently or kept), i.e. 0 allocations
     assert np.count_nonzero(probe.allocated) == 0 and np.count_nonzero(probe.retained) == 0, describe(probe)
     assert loop.safety.stop_reason == "completed"  # the loop really ran its cycles (no early stop)

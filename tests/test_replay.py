@@ -58,15 +58,19 @@ def test_replay_reproduces_the_loops_estimates(hil_log, tmp_path: Path) -> None:
     for c in ("est_x", "est_y", "est_theta", "est_vx", "est_vy", "est_omega"):
         err = np.abs(rp[idx, col[c]] - tr[c]).max()
         assert err < est_tol, (c, err)
-    # DJI commands are int16 currents: 20 A / 16384 per step × 0.3/19.2 N·m/A × 19.2 = 0.37 mN·m at the wheel
-    tol = 1e-6 if cfg.motors.protocol == "odrive" else 0.5 * 20 / 16384 * 0.3 + 1e-9
+    # DJI commands are int16 currents: 20 A / 16384 per step × 0.3/19.2 N·m/A × 19.2 = 0.37 mN·m at the wheel,
+    # rounded toward zero (the codec never sends more than asked): up to one whole step below the command
+    tol = 1e-6 if cfg.motors.protocol == "odrive" else 20 / 16384 * 0.3 + 1e-9
     for j in range(3):
-        err = np.abs(rp[idx, col[f"tau{j + 1}"]] - tr[f"tau{j + 1}"]).max()
+        sent, asked = rp[idx, col[f"tau{j + 1}"]], tr[f"tau{j + 1}"]
+        err = np.abs(sent - asked).max()
         assert err <= tol, (j, err)
+        # never more than asked (ODrive: float32 toward zero; the trace prints 9 digits, hence the 1e-6)
+        assert (np.abs(sent) <= np.abs(asked) + 1e-6).all(), j
     s = res.summary
     assert s["cycles"] == len(rp) and s["frames"]["feedback"] >= 3 * 2000
-    # the paper's ±1 N·m, as sent: DJI rounds the current to the nearest step, up to half a step (0.18 mN·m) over
-    assert max(s["max_abs_torque"]) <= 1.0 + tol
+    # the paper's ±1 N·m, as sent: never over (both codecs round toward zero, c529852)
+    assert max(s["max_abs_torque"]) <= 1.0
 
 
 def test_omr_replay_writes_the_trace_summary_and_figures(hil_log, tmp_path: Path) -> None:
@@ -126,8 +130,10 @@ def test_decode_command_inverts_send_torques(protocol: str) -> None:
             if n == 0b111:
                 break
     assert n == 0b111  # every wheel's command decoded (ODrive: one frame each; DJI: one frame for all three)
-    # ODrive: float32; DJI: int16 current, 0.37 mN·m per step at the wheel (see above)
-    np.testing.assert_allclose(out, tau, atol=1e-7 if protocol == "odrive" else 0.5 * 20 / 16384 * 0.3 + 1e-9)
+    # ODrive: float32; DJI: int16 current, 0.37 mN·m per step at the wheel (see above), rounded toward zero (never
+    # more than asked): up to one step below
+    np.testing.assert_allclose(out, tau, atol=1e-7 if protocol == "odrive" else 20 / 16384 * 0.3 + 1e-9)
+    assert (np.abs(out) <= np.abs(tau)).all()
     # a frame that is not one of the protocol's torque commands is rejected, nothing written
     p = get_protocol(protocol)
     p.configure(wheel_configs(cfg))
