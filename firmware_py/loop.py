@@ -32,6 +32,7 @@ from firmware_py.config import Config
 from firmware_py.controllers import Controller
 from firmware_py.controllers.base import N_SIGNALS
 from firmware_py.estimator import StateEstimator
+from firmware_py.fusion import carry_forward, max_reading_age
 from firmware_py.safety import SafetySupervisor
 from firmware_py.telemetry import TelemetryRing
 from firmware_py.timing import CLOCKS, DeadlineClock, LoopStats
@@ -160,7 +161,7 @@ class ControlLoop:
         tau, tau_cmd, tau_prev = [0.0] * 3, [0.0] * 3, [0.0] * 3
         last_fb_t, fb_age, axis_error = [0.0] * 3, [0.0] * 3, [0] * 3
         fresh_est = [False] * 3  # realtime: the fresh readings young enough to fuse (at most max_age old)
-        max_age = max(5.0 * Ts, 0.005)
+        max_age = max_reading_age(Ts)
         fb_angle, fb_speed, fb_stamp, fb_error, fresh = fb.angle, fb.speed, fb.stamp, fb.axis_error, fb.fresh
         # telemetry views, made once (slicing per cycle would make a view object each time)
         sig_view = row[_C["sig0"] : _C["sig0"] + N_SIGNALS]
@@ -245,22 +246,11 @@ class ControlLoop:
                         i += 1
                     est.update(t, angle, speed, tau_prev, fresh)
                 else:
-                    # Realtime: each frame was sampled when the driver sent it, not at this cycle's wake-up.
-                    # Carry every fresh angle forward by its own age (φ + ω·age) and estimate at the wall
-                    # time of this cycle: a 1 ms phase slip at 2 rad/s is 2e-3 rad, ~10σ of the encoder.
-                    # A reading older than max_age (it waited for the loop through a stall of the machine) is
-                    # not fused: it tells the state of then; the filter predicts, the next readings correct.
+                    # Realtime: each angle carried forward by its own age to the wall time of this cycle, a
+                    # reading older than max_age not fused (firmware_py/fusion.py: the rule omr replay applies)
                     t_now = wall()
-                    i = 0
-                    while i < 3:
-                        a = fb_angle.item(i)
-                        w = fb_speed.item(i)
-                        age = t_now - fb_stamp.item(i)
-                        ok = 0.0 <= age < max_age
-                        angle_now[i] = a + w * age if ok else a
-                        speed[i] = w
-                        fresh_est[i] = ok and fresh[i]
-                        i += 1
+                    carry_forward(fb_angle, fb_speed, fb_stamp, fresh, t_now, max_age, angle_now, speed,
+                                  fresh_est)
                     est.update(t_now - t_est0, angle_now, speed, tau_prev, fresh_est)
                 t_estimated = perf()
                 tau_arr = ctrl.step(t, x1, x2, dt)

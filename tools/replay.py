@@ -14,7 +14,8 @@ cycle as the loop ran them:
   force (the previous cycle's commands) — exactly the loop's collect → estimate → control → send order;
 * time is the log's, from the first torque command (t = 0, the loop's first cycle); in a lockstep HIL log that is
   the simulated time the loop ran on. With ``loop.clock: realtime`` each fresh angle is carried forward to the
-  cycle's time by its own age, as the loop does (firmware_py/loop.py).
+  cycle's time by its own age and a reading older than five periods is not fused: the loop's own function
+  (firmware_py/fusion.py).
 """
 
 from __future__ import annotations
@@ -35,6 +36,7 @@ from drivers.canlog import read_can_log
 from drivers.motor_group import MotorGroup
 from drivers.protocol import REJECT_REASONS, get_protocol
 from firmware_py.config import Config
+from firmware_py.fusion import carry_forward, max_reading_age
 
 #: columns of replay.csv
 COLUMNS: tuple[str, ...] = (
@@ -83,6 +85,9 @@ def replay_frames(cfg: Config, frames: Iterable[can.Message], source: str = "<fr
         tau_cycle = np.zeros(n)  # the commands of the current cycle, as decoded so far
         tau_frame = np.zeros(n)  # every wheel's last decoded command (handle_command writes it in place)
         angle_now = np.zeros(n)
+        speed_now = np.zeros(n)
+        fuse = np.zeros(n, dtype=bool)  # realtime: the fresh readings young enough to fuse
+        max_age = max_reading_age(cfg.sim.Ts)
         rows: list[list[float]] = []
         counts = {"frames": 0, "feedback": 0, "status": 0, "commands": 0}
         rejects = [0] * len(REJECT_REASONS)
@@ -115,11 +120,10 @@ def replay_frames(cfg: Config, frames: Iterable[can.Message], source: str = "<fr
                     fresh = fb.fresh.copy()
                     if not estimate:
                         pass
-                    elif realtime:  # carry each angle forward to the cycle's time by its own age (loop.py)
-                        for i in range(n):
-                            age = ts - fb.stamp[i]
-                            angle_now[i] = fb.angle[i] + fb.speed[i] * age if 0.0 <= age < 0.05 else fb.angle[i]
-                        est.update(t, angle_now, fb.speed, tau_in_force, fresh)
+                    elif realtime:  # the loop's rule (firmware_py/fusion.py): carried by its age, stale not fused
+                        carry_forward(fb.angle, fb.speed, fb.stamp, fresh, ts, max_age, angle_now, speed_now,
+                                      fuse)
+                        est.update(t, angle_now, speed_now, tau_in_force, fuse)
                     else:
                         est.update(t, fb.angle, fb.speed, tau_in_force, fresh)
                     rows.append([t, *fb.angle, *fb.speed, *tau_frame, float(fresh.sum()), *est.x1, *est.x2])
