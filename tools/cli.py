@@ -268,9 +268,16 @@ def cmd_check_config(a: argparse.Namespace) -> int:
 
 
 def cmd_plot(a: argparse.Namespace) -> int:
+    from firmware_py.results import OutputFolder
     from tools import figures
 
-    written = figures.plot_dir(a.dir, _load(a.config) if a.config is not None else None)
+    cfg = _load(a.config) if a.config is not None else None
+    figures._figure_class()  # matplotlib missing: say what to install, first
+    runs = figures.find_runs(a.dir)  # (a clear error for a folder without traces, before anything is locked)
+    # the lock omr sim/hil hold while they write there: on --out, the parent of each run folder
+    folder = a.dir.parent if runs == [a.dir] else a.dir
+    with OutputFolder(folder, option="omr plot: folder"):  # figures are written atomically (tools/figures.py)
+        written = figures.plot_dir(a.dir, cfg)
     for folder, pngs in written.items():
         print(f"{folder}: " + ", ".join(p.name for p in pngs))
     return 0

@@ -33,17 +33,21 @@ def cmd_replay(a: argparse.Namespace) -> int:
         from tools.cli_hil import _check_mcap
 
         _check_mcap()
+    from firmware_py.results import OutputFolder, write_atomic
+
     cfg = load_config(a.config)
     out = a.out if a.out is not None else Path("out/replay") / a.log.stem
     try:
-        res = replay(cfg, a.log, out, figures=not a.no_figures)
-        if a.mcap:
-            from drivers.canlog import read_can_log
-            from tools.mcapfile import write_mcap
-            from tools.replay import COLUMNS
+        with OutputFolder(out):  # checked and locked as omr sim/hil's; every file complete or absent
+            res = replay(cfg, a.log, out, figures=not a.no_figures)
+            if a.mcap:
+                from drivers.canlog import read_can_log
+                from tools.mcapfile import write_mcap
+                from tools.replay import COLUMNS
 
-            write_mcap(out / "replay.mcap", list(read_can_log(a.log)), "/omr/replay", COLUMNS, res.table,
-                       res.summary["t0_log_s"], name="omni_dsc.Replay")
+                frames = list(read_can_log(a.log))
+                write_atomic(out / "replay.mcap", lambda tmp: write_mcap(
+                    tmp, frames, "/omr/replay", COLUMNS, res.table, res.summary["t0_log_s"], name="omni_dsc.Replay"))
     except (CanLogError, ReplayError) as e:
         raise UsageError(str(e)) from None
     s = res.summary

@@ -37,6 +37,7 @@ from drivers.motor_group import MotorGroup
 from drivers.protocol import REJECT_REASONS, get_protocol
 from firmware_py.config import Config
 from firmware_py.fusion import carry_forward, max_reading_age
+from firmware_py.results import atomic_open, clear_outputs, write_atomic
 
 #: columns of replay.csv
 COLUMNS: tuple[str, ...] = (
@@ -48,6 +49,8 @@ COLUMNS: tuple[str, ...] = (
     "est_x", "est_y", "est_theta", "est_vx", "est_vy", "est_omega",
 )
 FIGURES = ("wheels.png", "estimate.png", "xy.png")
+#: every file a replay writes into its folder
+OUTPUTS = ("replay.csv", "replay.json", *FIGURES, "replay.mcap")
 
 
 class ReplayError(ValueError):
@@ -180,8 +183,13 @@ def replay(cfg: Config, log: Path, out: Path, figures: bool = True) -> ReplayRes
     """Replay ``log`` and write ``out/replay.csv``, ``out/replay.json`` and (``figures``) the PNGs."""
     res = replay_frames(cfg, read_can_log(log), str(log))
     out.mkdir(parents=True, exist_ok=True)
-    np.savetxt(out / "replay.csv", res.table, delimiter=",", header=",".join(COLUMNS), comments="", fmt="%.9g")
-    (out / "replay.json").write_text(json.dumps(res.summary, indent=2) + "\n")
+    # an earlier replay's files never sit beside this one's; each file is written under its partial name and
+    # renamed when complete (firmware_py.results): a kill or a full disk leaves it complete or absent
+    clear_outputs(out, OUTPUTS)
+    write_atomic(out / "replay.csv", lambda tmp: np.savetxt(tmp, res.table, delimiter=",", header=",".join(COLUMNS),
+                                                            comments="", fmt="%.9g"))
+    with atomic_open(out / "replay.json") as fh:
+        fh.write(json.dumps(res.summary, indent=2) + "\n")
     if figures:
         draw(cfg, res.table, out)
     return res
