@@ -83,11 +83,33 @@ def version() -> str:
 _QUIET_LOGGERS = {"can.interfaces.socketcand.socketcand": logging.ERROR}
 
 
+class _StderrHandler(logging.StreamHandler):  # type: ignore[type-arg]
+    """Writes to ``sys.stderr`` as it is when a record is emitted, not the stream of when logging was set up.
+
+    ``basicConfig(stream=sys.stderr)`` keeps the stream object of that moment: when ``main()`` runs where
+    sys.stderr is replaced for a while (pytest's capture, a caller redirecting it), a record logged later — by a
+    daemon thread, at interpreter exit (the socketcand hub's session threads) — went to that stream, closed by
+    then, and logging printed "--- Logging error --- ValueError: I/O operation on closed file" instead.
+    (As the stdlib's own last-resort handler does.)
+    """
+
+    def __init__(self) -> None:
+        super().__init__(sys.stderr)
+
+    @property  # type: ignore[override]
+    def stream(self):  # type: ignore[no-untyped-def]
+        return sys.stderr
+
+    @stream.setter
+    def stream(self, _value) -> None:  # type: ignore[no-untyped-def]
+        pass  # (StreamHandler.__init__ and setStream assign it; the current sys.stderr is always used)
+
+
 def setup_logging(verbosity: int = 0) -> None:
     """stdlib logging for the ``omr`` process (library modules only ever call ``logging.getLogger``)."""
     level = logging.WARNING if verbosity <= 0 else logging.INFO if verbosity == 1 else logging.DEBUG
-    logging.basicConfig(level=level, format="omr: %(levelname)s: %(name)s: %(message)s", stream=sys.stderr,
-                        force=True)
+    logging.basicConfig(level=level, format="omr: %(levelname)s: %(name)s: %(message)s",
+                        handlers=[_StderrHandler()], force=True)
     if verbosity < 2:
         for name, lvl in _QUIET_LOGGERS.items():
             logging.getLogger(name).setLevel(lvl)
