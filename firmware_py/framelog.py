@@ -27,7 +27,7 @@ from collections.abc import Iterator
 import can
 import numpy as np
 
-#: flag bits of a recorded frame (_TX: sent by the bus that recorded it; python-can's ``is_rx`` False)
+#: flag bits of a recorded frame (FLAG_TX: sent by the bus that recorded it; python-can's ``is_rx`` False)
 FLAG_EXT, FLAG_RTR, FLAG_ERR, FLAG_FD, FLAG_BRS, FLAG_ESI, FLAG_TX = 1, 2, 4, 8, 16, 32, 64
 
 __all__ = ["FrameRing", "RingWriter"]
@@ -100,11 +100,6 @@ class FrameRing:
             self._b = self._next[b]
         self._j = j
         self.written += 1.0  # last: a concurrent reader sees only complete frames
-
-    @property
-    def filling(self) -> bool:
-        """Past three quarters: time for the background writer."""
-        return self.written - self.read > self.half
 
     def take(self) -> Iterator[tuple[float, float, int, int, int, bytes]]:
         """The frames recorded since the last take, oldest first (writer side; allocates as it goes)."""

@@ -119,7 +119,7 @@ class InProcessBus(can.BusABC):
             log = self._ch.log
             if log is not None:
                 ring.record(msg, ts, log.next_seq())
-                if ring.written - ring.read > ring.half:  # (not ring.filling: a property call per frame)
+                if ring.written - ring.read > ring.half:
                     log.half_full()
 
     def _deliver(self, msg: can.Message, ts: float, channel: str) -> None:

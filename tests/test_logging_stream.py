@@ -41,3 +41,16 @@ def test_a_record_after_the_setup_stream_closed_goes_to_the_current_stderr(monke
     text = now.getvalue()
     assert "Logging error" not in text and "closed file" not in text, text
     assert "omr: DEBUG: hil.socketcand_hub: client 127.0.0.1:1 disconnected" in text
+
+
+def test_main_called_from_python_leaves_the_callers_logging_as_it_was(restore_logging, capsys) -> None:
+    root = logging.getLogger()
+    handlers, level = root.handlers[:], root.level
+    quiet = logging.getLogger("can.interfaces.socketcand.socketcand")
+    quiet.setLevel(logging.NOTSET)
+    from tools.cli import main
+
+    assert main(["-vv", "describe-config"]) == 0  # omr -vv: debug logging while the command runs
+    assert root.handlers == handlers and root.level == level  # then the caller's again (pytest's, here)
+    assert main(["describe-config"]) == 0  # without -vv, python-can's socketcand client is set to ERROR
+    assert root.handlers == handlers and root.level == level and quiet.level == logging.NOTSET

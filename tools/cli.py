@@ -361,6 +361,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     # a signal the parent ignores (SIGHUP under nohup, SIGINT for a background job) stays ignored
     previous = [(s_, signal.signal(s_, _interrupt)) for s_ in STOP_SIGNALS
                 if signal.getsignal(s_) is not signal.SIG_IGN]
+    logging_was = _logging_state()
     try:
         return _main(argv)
     except KeyboardInterrupt as e:  # while the command line was being read
@@ -380,6 +381,23 @@ def main(argv: Sequence[str] | None = None) -> int:
         else:
             for s_, old in reversed(previous):
                 signal.signal(s_, old if old is not None else signal.SIG_DFL)
+            # called from Python (tests, a caller's script): its logging as it was, not `omr -vv`'s debug level
+            # left on for every thread that logs later (the socketcand hub's session threads, at exit)
+            _restore_logging(logging_was)
+
+
+def _logging_state() -> tuple[list[logging.Handler], int, dict[str, int]]:
+    root = logging.getLogger()
+    return root.handlers[:], root.level, {n: logging.getLogger(n).level for n in _QUIET_LOGGERS}
+
+
+def _restore_logging(state: tuple[list[logging.Handler], int, dict[str, int]]) -> None:
+    handlers, level, quiet = state
+    root = logging.getLogger()
+    root.handlers[:] = handlers
+    root.setLevel(level)
+    for name, lvl in quiet.items():
+        logging.getLogger(name).setLevel(lvl)
 
 
 def _main(argv: Sequence[str] | None) -> int:
