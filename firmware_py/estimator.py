@@ -166,11 +166,6 @@ class _WheelFilterModel:
         #: R = diag(σ_φ², σ_ω²)
         self.r_angle = self.angle_sigma**2
         self.r_speed = self.speed_sigma**2
-        #: Estimated wheel angles φ [rad] (unwrapped, wheel side) and speeds ω_w [rad/s].
-        self.angle = np.zeros(3)
-        self.omega = np.zeros(3)
-        #: Last measured wheel angles, unwrapped [rad] (odometry integrates their increments).
-        self.angle_meas = np.zeros(3)
         self._dt = 0.0
 
     def _needs_rebuild(self, dt: float) -> bool:
@@ -185,16 +180,34 @@ class WheelStateEstimator(_WheelFilterModel):
     covariance is propagated through every update, a missing reading included (predict only), so P grows
     across a feedback gap exactly as filterpy's does.
 
+    Two exact shortcuts, neither of which changes a single bit of the result:
+
+    * **One covariance for three wheels.** P, K and the Joseph update depend only on dt, on which wheels have a
+      reading and on R — not on the readings or the torques. The three wheels start with the same P; while every
+      update treats them alike (all three fresh, or all three stale) their covariances stay bitwise equal, so
+      P and K are computed once and each wheel applies K to its own innovation. When one wheel misses a frame
+      the filters fall back to a covariance per wheel, and share again as soon as the three are bitwise equal
+      (the fixed point of the Riccati recursion after the gap).
+    * **Steady state.** Once an update gives the shared P of two updates before to the last bit (the discrete
+      Riccati recursion's fixed point for this dt, R and H — in floating point often a cycle of two neighbouring
+      values rather than one), the following updates with the same F, Q, H, R and every wheel fresh repeat that
+      cycle: its two P and K are reused without recomputing. A rebuild of F, B, Q (dt moved
+      by more than ``dt_rtol``), an update without prediction (dt ≤ 0), a stale wheel or a change of H (angle
+      only ↔ angle and speed) ends the shortcut, and the full recursion runs.
+
     Parameters
     ----------
     See :class:`_WheelFilterModel`.
 
     Attributes
     ----------
-    angle, omega, angle_meas : ndarray, shape (3,)
-        Posterior angle and speed, last measured (unwrapped) angle, per wheel (written in place).
     angle_l, omega_l, angle_meas_l : list of float
-        The same as Python lists (what the odometry and the loop read: no numpy scalars).
+        Posterior angle and speed, last measured (unwrapped) angle, per wheel (written in place; what the
+        odometry and the loop read: no numpy scalars). ``angle``, ``omega``, ``angle_meas`` are the same as
+        arrays (read-outs that allocate).
+    steady_updates, shared_updates, updates : float
+        How many updates reused the steady-state P and K, how many computed one P for the three wheels, and
+        all of them (floats: an int counter above 256 would be a new object per update).
     """
 
     def __init__(self, params: RobotParams, **kw: float | int | bool | None) -> None:
@@ -205,7 +218,7 @@ class WheelStateEstimator(_WheelFilterModel):
         self._mw = [[float(v) for v in row] for row in self.Mw_r]
         self._b0 = [[0.0] * 3 for _ in range(3)]  # row 0 of B_i (angle)
         self._b1 = [[0.0] * 3 for _ in range(3)]  # row 1 of B_i (speed)
-        # per wheel: x = [φ, ω], P = [[p00, p01], [p10, p11]], and the last prior
+        # per wheel: x = [φ, ω], P = [[p00, p01], [p10, p11]] (when not shared), and the last prior
         self._x0 = [0.0] * 3
         self._x1 = [0.0] * 3
         self._p00 = [0.0] * 3
@@ -214,12 +227,41 @@ class WheelStateEstimator(_WheelFilterModel):
         self._p11 = [0.0] * 3
         self._prior0 = [0.0] * 3
         self._prior1 = [0.0] * 3
+        # the shared covariance (valid while _shared); _ss: the shared updates repeat a cycle of the last two (1 angle
+        # only, 2 angle and speed; 0 not known to)
+        self._shared = False
+        self._c00 = self._c01 = self._c10 = self._c11 = 0.0
+        self._ss = 0
+        # the last two shared updates, [p00, p01, p10, p11, k00, k01, k10, k11] each (_hi: the latest), and how many
+        # consecutive ones had the same F, Q, H, R (_hn, with _hmode the H: 1 angle only, 2 angle and speed)
+        self._hs = [[0.0] * 8, [0.0] * 8]
+        self._hi = 0
+        self._hn = 0.0
+        self._hmode = 0
         self.angle_l = [0.0] * 3
         self.omega_l = [0.0] * 3
         self.angle_meas_l = [0.0] * 3
+        self.steady_updates = 0.0
+        self.shared_updates = 0.0
+        self.updates = 0.0
         self._set_dt(1e-3)
 
     # ---- read-outs (allocate; not for the hot path) --------------------------------------------------
+
+    @property
+    def angle(self) -> np.ndarray:
+        """Estimated wheel angles φ [rad] (unwrapped, wheel side)."""
+        return np.array(self.angle_l)
+
+    @property
+    def omega(self) -> np.ndarray:
+        """Estimated wheel speeds ω_w [rad/s]."""
+        return np.array(self.omega_l)
+
+    @property
+    def angle_meas(self) -> np.ndarray:
+        """Last measured wheel angles, unwrapped [rad] (odometry integrates their increments)."""
+        return np.array(self.angle_meas_l)
 
     @property
     def x(self) -> np.ndarray:
@@ -229,6 +271,8 @@ class WheelStateEstimator(_WheelFilterModel):
     @property
     def P(self) -> np.ndarray:
         """Posterior covariances, shape (3, 2, 2)."""
+        if self._shared:
+            return np.array([[[self._c00, self._c01], [self._c10, self._c11]]] * 3)
         return np.array([[[self._p00[i], self._p01[i]], [self._p10[i], self._p11[i]]] for i in range(3)])
 
     @property
@@ -258,6 +302,8 @@ class WheelStateEstimator(_WheelFilterModel):
         self._q00 = q * dt**3 / 3.0
         self._q01 = q * dt**2 / 2.0
         self._q11 = q * dt
+        self._ss = 0  # a new F, Q: a new fixed point
+        self._hn = 0.0
         h = 0.5 * dt * dt
         for i in range(3):
             m, b0, b1 = self._mw[i], self._b0[i], self._b1[i]
@@ -277,6 +323,8 @@ class WheelStateEstimator(_WheelFilterModel):
         wheel_speed : sequence of 3 float, optional
             First speed reading [rad/s]; fused with ``omega0`` when given.
         """
+        self._shared = False
+        self._ss = 0
         for i in range(3):
             phi = float(wheel_angle[i])
             self._x0[i] = phi
@@ -287,6 +335,7 @@ class WheelStateEstimator(_WheelFilterModel):
             if wheel_speed is not None:
                 self._update2(i, phi, float(wheel_speed[i]))
             self._publish(i, phi)
+        self._try_share()
 
     def update(
         self,
@@ -310,14 +359,25 @@ class WheelStateEstimator(_WheelFilterModel):
             Wheel torques [N·m] commanded over the last dt (the command sent after the previous update).
         fresh : sequence of 3 bool, optional
             Which wheels have a new reading; a stale wheel is only predicted (its covariance grows), and its
-            predicted angle stands in for the measured one in :attr:`angle_meas`. Default: all fresh.
+            predicted angle stands in for the measured one in :attr:`angle_meas_l`. Default: all fresh.
         """
+        self.updates += 1.0
         predict = dt > 0.0
         if predict and abs(dt - self._dt) > self.dt_rtol * self._dt:
             self._set_dt(dt)
         u0 = float(tau[0])
         u1 = float(tau[1])
         u2 = float(tau[2])
+        if fresh is None:
+            all_fresh, none_fresh = True, False
+        else:
+            all_fresh = bool(fresh[0] and fresh[1] and fresh[2])
+            none_fresh = not (fresh[0] or fresh[1] or fresh[2])
+        if self._shared and (all_fresh or none_fresh):
+            self._update_shared(predict, all_fresh, wheel_angle, wheel_speed, u0, u1, u2)
+            return
+        if self._shared:  # the wheels part: each gets its own copy of the shared covariance
+            self._unshare()
         period = self.angle_period
         i = 0
         while i < 3:
@@ -335,6 +395,125 @@ class WheelStateEstimator(_WheelFilterModel):
                     self._update2(i, phi, float(wheel_speed[i]))
                 self._publish(i, phi)
             i += 1
+        self._try_share()
+
+    def _update_shared(self, predict: bool, fresh: bool, wheel_angle: FloatSeq, wheel_speed: FloatSeq | None,
+                       u0: float, u1: float, u2: float) -> None:
+        """The update of the three wheels with one covariance (all fresh, or all stale): see the class."""
+        dt = self._F01
+        mode = 0 if not fresh else (1 if wheel_speed is None else 2)
+        k00 = k01 = k10 = k11 = 0.0
+        if predict and mode != 0 and self._ss == mode:
+            # the cycle: this update's gain and posterior are those of two updates ago
+            hi = self._hi ^ 1
+            self._hi = hi
+            h = self._hs[hi]
+            self._c00, self._c01, self._c10, self._c11 = h[0], h[1], h[2], h[3]
+            k00, k01, k10, k11 = h[4], h[5], h[6], h[7]
+            self.steady_updates += 1.0
+        else:
+            self.shared_updates += 1.0
+            p00, p01, p10, p11 = self._c00, self._c01, self._c10, self._c11
+            if predict:  # P = F P Fᵀ + Q (the arithmetic of _predict)
+                f00 = p00 + dt * p10
+                f01 = p01 + dt * p11
+                p00, p01, p10, p11 = (f00 + f01 * dt) + self._q00, f01 + self._q01, \
+                    (p10 + p11 * dt) + self._q01, p11 + self._q11
+            if mode == 2:  # the arithmetic of _update2
+                r0, r1 = self.r_angle, self.r_speed
+                s00 = p00 + r0
+                s11 = p11 + r1
+                det = s00 * s11 - p01 * p10
+                si00, si01, si10, si11 = s11 / det, -p01 / det, -p10 / det, s00 / det
+                k00 = p00 * si00 + p01 * si10
+                k01 = p00 * si01 + p01 * si11
+                k10 = p10 * si00 + p11 * si10
+                k11 = p10 * si01 + p11 * si11
+                a00, a01, a10, a11 = 1.0 - k00, -k01, -k10, 1.0 - k11
+                m00 = a00 * p00 + a01 * p10
+                m01 = a00 * p01 + a01 * p11
+                m10 = a10 * p00 + a11 * p10
+                m11 = a10 * p01 + a11 * p11
+                kr00, kr01, kr10, kr11 = k00 * r0, k01 * r1, k10 * r0, k11 * r1
+                p00, p01, p10, p11 = (m00 * a00 + m01 * a01) + (kr00 * k00 + kr01 * k01), \
+                    (m00 * a10 + m01 * a11) + (kr00 * k10 + kr01 * k11), \
+                    (m10 * a00 + m11 * a01) + (kr10 * k00 + kr11 * k01), \
+                    (m10 * a10 + m11 * a11) + (kr10 * k10 + kr11 * k11)
+            elif mode == 1:  # the arithmetic of _update1
+                r0 = self.r_angle
+                si = 1.0 / (p00 + r0)
+                k00, k10 = p00 * si, p10 * si
+                a00, a10 = 1.0 - k00, -k10
+                m00, m01 = a00 * p00, a00 * p01
+                m10, m11 = a10 * p00 + p10, a10 * p01 + p11
+                kr0, kr1 = k00 * r0, k10 * r0
+                p00, p01, p10, p11 = m00 * a00 + kr0 * k00, (m00 * a10 + m01) + kr0 * k10, \
+                    m10 * a00 + kr1 * k00, (m10 * a10 + m11) + kr1 * k10
+            # P_k == P_(k-2) after two updates with the same F, Q, H, R: f(P_(k-2)) = P_(k-1), f(P_(k-1)) = P_k =
+            # P_(k-2), a cycle of period 2 (or 1: a fixed point), repeated exactly from here on
+            proper = predict and mode != 0
+            h = self._hs[self._hi ^ 1]  # P, K of update k−2, overwritten with update k's
+            if proper and mode == self._hmode and self._hn >= 1.0 and p00 == h[0] and p01 == h[1] \
+                    and p10 == h[2] and p11 == h[3]:
+                self._ss = mode
+            else:
+                self._ss = 0
+            h[0], h[1], h[2], h[3], h[4], h[5], h[6], h[7] = p00, p01, p10, p11, k00, k01, k10, k11
+            self._hi ^= 1
+            if proper and mode == self._hmode:
+                self._hn += 1.0
+            else:
+                self._hn = 1.0 if proper else 0.0
+                self._hmode = mode if proper else 0
+            self._c00, self._c01, self._c10, self._c11 = p00, p01, p10, p11
+        # the states, each wheel with its own torques and innovation
+        X0, X1, PR0, PR1 = self._x0, self._x1, self._prior0, self._prior1
+        A, W, M = self.angle_l, self.omega_l, self.angle_meas_l
+        B0, B1 = self._b0, self._b1
+        period = self.angle_period
+        i = 0
+        while i < 3:
+            x0, x1 = X0[i], X1[i]
+            if predict:  # x = F x + B u
+                b0, b1 = B0[i], B1[i]
+                x0 = (x0 + dt * x1) + (b0[0] * u0 + b0[1] * u1 + b0[2] * u2)
+                x1 = x1 + (b1[0] * u0 + b1[1] * u1 + b1[2] * u2)
+                PR0[i] = x0
+                PR1[i] = x1
+            if mode == 0:
+                phi = x0
+            else:
+                phi = float(wheel_angle[i])
+                if period > 0.0:
+                    phi += period * _floor((x0 - phi) / period + 0.5)
+                y0 = phi - x0
+                if mode == 2:
+                    y1 = float(wheel_speed[i]) - x1  # type: ignore[index]
+                    x0, x1 = x0 + (k00 * y0 + k01 * y1), x1 + (k10 * y0 + k11 * y1)
+                else:
+                    x0, x1 = x0 + k00 * y0, x1 + k10 * y0
+            X0[i] = A[i] = x0
+            X1[i] = W[i] = x1
+            M[i] = phi
+            i += 1
+
+    def _unshare(self) -> None:
+        """Give every wheel its own copy of the shared covariance (the wheels are about to be treated apart)."""
+        for i in range(3):
+            self._p00[i], self._p01[i], self._p10[i], self._p11[i] = self._c00, self._c01, self._c10, self._c11
+        self._shared = False
+        self._ss = 0
+        self._hn = 0.0
+
+    def _try_share(self) -> None:
+        """Share one covariance again when the three wheels' are bitwise equal."""
+        p00, p01, p10, p11 = self._p00, self._p01, self._p10, self._p11
+        if (p00[0] == p00[1] == p00[2] and p01[0] == p01[1] == p01[2] and p10[0] == p10[1] == p10[2]
+                and p11[0] == p11[1] == p11[2]):
+            self._c00, self._c01, self._c10, self._c11 = p00[0], p01[0], p10[0], p11[0]
+            self._shared = True
+            self._ss = 0
+            self._hn = 0.0
 
     def _predict(self, i: int, u0: float, u1: float, u2: float) -> None:
         """x = F x + B u; P = F P Fᵀ + Q (filterpy's predict, alpha = 1)."""
@@ -402,13 +581,9 @@ class WheelStateEstimator(_WheelFilterModel):
         self._p11[i] = (m10 * a10 + m11) + kr1 * k1
 
     def _publish(self, i: int, phi_meas: float) -> None:
-        x0, x1 = self._x0[i], self._x1[i]
-        self.angle_l[i] = x0
-        self.omega_l[i] = x1
+        self.angle_l[i] = self._x0[i]
+        self.omega_l[i] = self._x1[i]
         self.angle_meas_l[i] = phi_meas
-        self.angle[i] = x0
-        self.omega[i] = x1
-        self.angle_meas[i] = phi_meas
 
 
 class FilterpyWheelEstimator(_WheelFilterModel):
@@ -423,6 +598,11 @@ class FilterpyWheelEstimator(_WheelFilterModel):
         from filterpy.kalman import KalmanFilter
 
         super().__init__(params, **kw)  # type: ignore[arg-type]
+        #: Estimated wheel angles φ [rad] (unwrapped, wheel side) and speeds ω_w [rad/s].
+        self.angle = np.zeros(3)
+        self.omega = np.zeros(3)
+        #: Last measured wheel angles, unwrapped [rad] (odometry integrates their increments).
+        self.angle_meas = np.zeros(3)
         self._F = np.eye(2)
         self._Q = np.zeros((2, 2))
         self._B = [np.zeros((2, 3)) for _ in range(3)]
