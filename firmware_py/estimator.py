@@ -32,6 +32,8 @@ import numpy as np
 from firmware_py.model import _COS_A, _SIN_A, RobotParams, input_matrix, wheel_matrix
 
 TWO_PI = 2.0 * math.pi
+# cos, sin of the wheel angles α_1, α_2 as module floats (α_0 = 0); a tuple subscript per use costs more
+_CA1, _SA1, _CA2, _SA2 = _COS_A[1], _SIN_A[1], _COS_A[2], _SIN_A[2]
 
 FloatSeq = Sequence[float] | np.ndarray
 
@@ -205,9 +207,10 @@ class WheelStateEstimator(_WheelFilterModel):
         Posterior angle and speed, last measured (unwrapped) angle, per wheel (written in place; what the
         odometry and the loop read: no numpy scalars). ``angle``, ``omega``, ``angle_meas`` are the same as
         arrays (read-outs that allocate).
-    steady_updates, shared_updates, updates : float
-        How many updates reused the steady-state P and K, how many computed one P for the three wheels, and
-        all of them (floats: an int counter above 256 would be a new object per update).
+    steady_updates, shared_updates, updates, rebuilds : float
+        How many updates reused the steady-state P and K, how many computed one P for the three wheels, all of
+        them, and how many rebuilt F, B, Q for a new dt (floats: an int counter above 256 would be a new object
+        per update).
     """
 
     def __init__(self, params: RobotParams, **kw: float | int | bool | None) -> None:
@@ -244,6 +247,7 @@ class WheelStateEstimator(_WheelFilterModel):
         self.steady_updates = 0.0
         self.shared_updates = 0.0
         self.updates = 0.0
+        self.rebuilds = -1.0  # (the one below is not a rebuild)
         self._set_dt(1e-3)
 
     # ---- read-outs (allocate; not for the hot path) --------------------------------------------------
@@ -304,12 +308,15 @@ class WheelStateEstimator(_WheelFilterModel):
         self._q11 = q * dt
         self._ss = 0  # a new F, Q: a new fixed point
         self._hn = 0.0
+        self.rebuilds += 1.0
         h = 0.5 * dt * dt
-        for i in range(3):
+        i = 0
+        while i < 3:  # (a realtime loop rebuilds often: no range objects, the inner loop unrolled)
             m, b0, b1 = self._mw[i], self._b0[i], self._b1[i]
-            for j in range(3):
-                b0[j] = m[j] * h
-                b1[j] = m[j] * dt
+            m0, m1, m2 = m[0], m[1], m[2]
+            b0[0], b0[1], b0[2] = m0 * h, m1 * h, m2 * h
+            b1[0], b1[1], b1[2] = m0 * dt, m1 * dt, m2 * dt
+            i += 1
 
     def start(self, wheel_angle: FloatSeq, omega0: FloatSeq, wheel_speed: FloatSeq | None = None) -> None:
         """Initialise the filters at the first reading.
@@ -773,10 +780,10 @@ class OmniOdometry:
         th = x1[2] + 0.5 * dtheta
         st, ct = math.sin(th), math.cos(th)
         # sin(θ+α) = sθ cα + cθ sα, cos(θ+α) = cθ cα − sθ sα (α_0 = 0)
-        s1 = st * _COS_A[1] + ct * _SIN_A[1]
-        c1 = ct * _COS_A[1] - st * _SIN_A[1]
-        s2 = st * _COS_A[2] + ct * _SIN_A[2]
-        c2 = ct * _COS_A[2] - st * _SIN_A[2]
+        s1 = st * _CA1 + ct * _SA1
+        c1 = ct * _CA1 - st * _SA1
+        s2 = st * _CA2 + ct * _SA2
+        c2 = ct * _CA2 - st * _SA2
         k = 2.0 * r / 3.0
         x = x1[0] + k * (-st * d0 - s1 * d1 - s2 * d2)
         y = x1[1] + k * (ct * d0 + c1 * d1 + c2 * d2)
@@ -788,15 +795,28 @@ class OmniOdometry:
         out[0] = x
         out[1] = y
         out[2] = theta
-        self._velocity(theta, float(wheel_speed[0]), float(wheel_speed[1]), float(wheel_speed[2]))
+        # the velocity at the new θ (the arithmetic of _velocity, inline: no call on the hot path)
+        w0, w1, w2 = float(wheel_speed[0]), float(wheel_speed[1]), float(wheel_speed[2])
+        st, ct = math.sin(theta), math.cos(theta)
+        s1 = st * _CA1 + ct * _SA1
+        c1 = ct * _CA1 - st * _SA1
+        s2 = st * _CA2 + ct * _SA2
+        c2 = ct * _CA2 - st * _SA2
+        vx = k * (-st * w0 - s1 * w1 - s2 * w2)
+        vy = k * (ct * w0 + c1 * w1 + c2 * w2)
+        w = r / (3.0 * L) * (w0 + w1 + w2)
+        x2, out = self.x2_l, self.x2
+        x2[0] = out[0] = vx
+        x2[1] = out[1] = vy
+        x2[2] = out[2] = w
 
     def _velocity(self, theta: float, w0: float, w1: float, w2: float) -> None:
         r, L = self.r, self.L
         st, ct = math.sin(theta), math.cos(theta)
-        s1 = st * _COS_A[1] + ct * _SIN_A[1]
-        c1 = ct * _COS_A[1] - st * _SIN_A[1]
-        s2 = st * _COS_A[2] + ct * _SIN_A[2]
-        c2 = ct * _COS_A[2] - st * _SIN_A[2]
+        s1 = st * _CA1 + ct * _SA1
+        c1 = ct * _CA1 - st * _SA1
+        s2 = st * _CA2 + ct * _SA2
+        c2 = ct * _CA2 - st * _SA2
         k = 2.0 * r / 3.0
         vx = k * (-st * w0 - s1 * w1 - s2 * w2)
         vy = k * (ct * w0 + c1 * w1 + c2 * w2)

@@ -312,6 +312,12 @@ class ControlLoop:
         first = stats.step_s[: min(m, 100)] * 1e6
         timing["first_100_step_us"] = {"p50": float(np.percentile(first, 50)), "max": float(first.max())} \
             if len(first) else {}
+        # how often the wheel filters shared one covariance and how often they reused a steady-state one
+        # (firmware_py.estimator.WheelStateEstimator), counted since the estimator was built
+        w = getattr(est, "wheels", None)
+        if hasattr(w, "steady_updates"):
+            timing["estimator_updates"] = {"all": int(w.updates), "shared": int(w.shared_updates),
+                                           "steady": int(w.steady_updates), "dt_rebuilds": int(w.rebuilds)}
         for j in range(3):
             self.tau_cmd[j], self.tau_prev[j], self.last_fb_t[j], self.fb_age[j] = (
                 tau_cmd[j], tau_prev[j], last_fb_t[j], fb_age[j])
