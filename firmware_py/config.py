@@ -307,7 +307,9 @@ class EstimatorConfig:
                                   "timestamp against sampling): an angle error of ω·this", "s", ge=0, le=0.1)
     speed_sigma: float = param(0.05, "std of a speed measurement", "rad/s", gt=0)
     accel_psd: float = param(2.0, "process noise: white wheel-acceleration PSD", "(rad/s²)²/Hz", gt=0)
-    use_speed: bool = param(True, "also use the driver's speed measurement (not only the angle)")
+    use_speed: bool = param(True, "fuse the drive's reported speed as a measurement alongside the angle; false: the "
+                            "angle only (and, in a realtime loop, a reading's angle is carried to the loop's time "
+                            "with the filter's speed instead of the reported one)")
 
 
 @dataclass(frozen=True)

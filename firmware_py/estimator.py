@@ -842,6 +842,9 @@ class StateEstimator:
         Nominal robot parameters.
     wheels : WheelStateEstimator or FilterpyWheelEstimator, optional
         A configured wheel estimator (encoder, gear ratio, noise); default ``WheelStateEstimator(params)``.
+    use_speed : bool
+        True: the drives' speed readings are fused as a measurement alongside the angles; False: the angles
+        only (``estimator.use_speed``; the speeds passed to :meth:`update` are then ignored).
 
     Attributes
     ----------
@@ -856,10 +859,14 @@ class StateEstimator:
     """
 
     def __init__(
-        self, params: RobotParams, wheels: WheelStateEstimator | FilterpyWheelEstimator | None = None
+        self, params: RobotParams, wheels: WheelStateEstimator | FilterpyWheelEstimator | None = None,
+        use_speed: bool = True,
     ) -> None:
         self.params = params
         self.wheels = WheelStateEstimator(params) if wheels is None else wheels
+        #: fuse the drives' speed readings with the angles (H = I); False: angles only (H = [1, 0]), the speed
+        #: readings passed to :meth:`update` are ignored (``estimator.use_speed``)
+        self.use_speed = bool(use_speed)
         self.odometry = OmniOdometry(params)
         self.x1 = self.odometry.x1
         self.x2 = self.odometry.x2
@@ -910,7 +917,8 @@ class StateEstimator:
         wheel_angle : sequence of 3 float
             Wheel angles [rad, wheel side] (continuous, or wrapped per motor revolution as configured).
         wheel_speed : sequence of 3 float or None
-            Wheel speeds [rad/s, wheel side], or None when the drive does not report them.
+            Wheel speeds [rad/s, wheel side], or None when the drive does not report them (ignored when
+            ``use_speed`` is False).
         tau_cmd : sequence of 3 float
             Wheel torques [N·m] in effect since the previous update (ignored on the first one).
         fresh : sequence of 3 bool, optional
@@ -918,6 +926,8 @@ class StateEstimator:
             from their filter instead of re-fusing an old reading as if it were current.
         """
         wheels = self.wheels
+        if not self.use_speed:
+            wheel_speed = None
         if not self._started:
             wheels.start(wheel_angle, self._omega0, wheel_speed)
             self.odometry.reset(self._x1_0, wheels.angle_meas)

@@ -160,6 +160,9 @@ class ControlLoop:
         tau, tau_cmd, tau_prev = [0.0] * 3, [0.0] * 3, [0.0] * 3
         last_fb_t, fb_age, axis_error = [0.0] * 3, [0.0] * 3, [0] * 3
         fresh_est = [False] * 3  # realtime: the fresh readings young enough to fuse (at most max_age old)
+        # realtime: the speed that carries a reading's angle to the loop's time — the drive's own, or with
+        # estimator.use_speed false (its speed is not trusted) the filter's latest estimate
+        carry = None if getattr(est, "use_speed", True) else getattr(est.wheels, "omega_l", None)
         max_age = max(5.0 * Ts, 0.005)
         fb_angle, fb_speed, fb_stamp, fb_error, fresh = fb.angle, fb.speed, fb.stamp, fb.axis_error, fb.fresh
         # telemetry views, made once (slicing per cycle would make a view object each time)
@@ -255,10 +258,12 @@ class ControlLoop:
                     while i < 3:
                         a = fb_angle.item(i)
                         w = fb_speed.item(i)
+                        speed[i] = w
+                        if carry is not None:
+                            w = carry[i]
                         age = t_now - fb_stamp.item(i)
                         ok = 0.0 <= age < max_age
                         angle_now[i] = a + w * age if ok else a
-                        speed[i] = w
                         fresh_est[i] = ok and fresh[i]
                         i += 1
                     est.update(t_now - t_est0, angle_now, speed, tau_prev, fresh_est)

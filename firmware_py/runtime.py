@@ -68,7 +68,7 @@ def make_estimator(cfg: Config) -> StateEstimator:
         p, encoder_cpr=e.encoder_cpr, gear_ratio=gear, wrapped_angle=False,
         speed_sigma=e.speed_sigma, accel_psd=e.accel_psd, angle_sigma=angle_sigma,
     )
-    return StateEstimator(p, wheels)
+    return StateEstimator(p, wheels, use_speed=e.use_speed)
 
 
 @dataclass

@@ -150,3 +150,65 @@ def test_state_estimator_same_with_either_filter(use_speed: bool) -> None:
     np.testing.assert_allclose(ours.x2, ref.x2, rtol=0.0, atol=1e-10)
     assert ours.x1_l == ours.x1.tolist() and ours.x2_l == ours.x2.tolist()
     assert all(math.isfinite(v) for v in ours.x1_l + ours.x2_l)
+
+
+def test_use_speed_false_fuses_the_angles_only() -> None:
+    # estimator.use_speed false: the speed readings the loop passes are ignored — the estimate is filterpy's
+    # angle-only filter (H = [1, 0]) fed no speeds at all, even when the readings are garbage (+3 rad/s bias);
+    # with use_speed true the same garbage pulls the estimate (so the flag is what makes the difference)
+    frames = frame_sequence(23, 1500, 0.0)
+    angle_only = StateEstimator(PAPER, use_speed=False)
+    ref = StateEstimator(PAPER, FilterpyWheelEstimator(PAPER))
+    fused = StateEstimator(PAPER)
+    for est in (angle_only, ref, fused):
+        est.reset([0.1, -0.2, 0.3], [0.0, 0.0, 0.0])
+    for k, (dt, angles, speeds, tau, fresh) in enumerate(frames):
+        t = 1e-3 * k + dt
+        biased = [v + 3.0 for v in speeds]
+        angle_only.update(t, angles, biased, tau, fresh)
+        fused.update(t, angles, biased, tau, fresh)
+        ref.update(t, angles, None, tau, fresh)
+    np.testing.assert_allclose(angle_only.x1, ref.x1, rtol=0.0, atol=1e-10)
+    np.testing.assert_allclose(angle_only.x2, ref.x2, rtol=0.0, atol=1e-10)
+    np.testing.assert_allclose(angle_only.wheels.P, ref.wheels.P, rtol=1e-12)
+    # a 3 rad/s wheel-speed bias with the speed fused (σ_ω = 0.05 against 8192-cpr angles) moves the wheel speeds
+    # by a large fraction of it; angle-only it cannot (the estimates above equal the no-speed reference)
+    assert float(np.abs(fused.wheels.omega - angle_only.wheels.omega).max()) > 0.3
+
+
+def test_make_estimator_reads_estimator_use_speed() -> None:
+    from dataclasses import replace
+
+    from firmware_py.config import load_config
+    from firmware_py.runtime import make_estimator
+
+    cfg = load_config()
+    assert cfg.estimator.use_speed is True and make_estimator(cfg).use_speed is True  # the default: fused
+    off = replace(cfg, estimator=replace(cfg.estimator, use_speed=False))
+    est = make_estimator(off)
+    assert est.use_speed is False
+    est.reset([0.0, 0.0, 0.0], [0.0, 0.0, 0.0])
+    est.update(0.0, [0.0, 0.0, 0.0], [5.0, 5.0, 5.0], [0.0, 0.0, 0.0])
+    assert est.wheels.omega_l == [0.0, 0.0, 0.0]  # the speed readings were not fused at start-up either
+
+
+@pytest.mark.parametrize("protocol", ["odrive", "dji"])
+def test_lockstep_hil_with_angles_only(protocol: str, tmp_path) -> None:
+    # estimator.use_speed false on the paper scenario, 5 s lockstep: the run completes inside the bounds and the
+    # velocity estimate, from the angles alone, stays within 1e-2 m/s rms of the true plant (measured here:
+    # ODrive ≈ 3.7e-3, DJI ≈ 1.4e-3, against ≈ 0.5e-3 / 1.0e-3 with the speed fused), and differs from the fused run
+    from dataclasses import replace
+
+    from firmware_py.config import load_config
+    from hil.runner import HILOptions, run_hil
+
+    cfg = load_config("config/paper.yaml")
+    err = {}
+    for use_speed in (False, True):
+        c = replace(cfg, estimator=replace(cfg.estimator, use_speed=use_speed))
+        m, rc = run_hil(c, HILOptions(protocol=protocol, bus="virtual", clock="lockstep", duration=5.0,
+                                      out=tmp_path / str(use_speed), figures=False))
+        assert rc == 0 and m["safety"]["stop_reason"] == "completed", m["safety"]
+        err[use_speed] = m["estimator"]["velocity_rms_error"]
+    assert max(err[False]) < 1e-2, err
+    assert err[False] != err[True]
