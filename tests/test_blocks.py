@@ -53,6 +53,27 @@ def test_differentiator_constant_input_gives_zero_derivative():
     assert d.zeta2 == [0.0, 0.0, 0.0] and d.zeta1 == [1.0, 1.0, 1.0]
 
 
+def test_differentiator_three_axes_are_three_independent_channels_bit_for_bit():
+    # the three-channel fast path (all axes in one sub-step loop) gives the bits of three one-channel
+    # differentiators, for the configured sub-steps and for the longer ones of a skipped period
+    rng = np.random.default_rng(3)
+    d = LevantDifferentiator(2.0, 1.5, substeps=10)
+    ones = [LevantDifferentiator(2.0, 1.5, substeps=10, n=1) for _ in range(3)]
+    alpha = [0.1, 0.2, 0.3]
+    d.reset(alpha)
+    for i in range(3):
+        ones[i].reset([alpha[i]])
+    for k in range(3000):
+        alpha = [a + float(rng.normal(0.0, 0.01)) for a in alpha]
+        if k % 500 == 7:
+            alpha[1] = d.zeta1[1]  # e = 0 exactly: the third branch
+        m = (None, 10, 20, 40)[k % 4]
+        d.update(alpha, 1e-3, m)
+        for i in range(3):
+            ones[i].update([alpha[i]], 1e-3, m)
+        assert d.zeta1 == [o.zeta1[0] for o in ones] and d.zeta2 == [o.zeta2[0] for o in ones], k
+
+
 def test_rbf_basis_values():
     net = RBFNetwork(diagonal_centres(10, -1, 1), eta=4.0)
     S = net.basis(np.array([0.0, 0.0, 0.0]))

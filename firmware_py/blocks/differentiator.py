@@ -61,6 +61,9 @@ class LevantDifferentiator:
         sqrt = math.sqrt
         z1s, z2s = self.zeta1, self.zeta2
         n = self.n
+        if n == 3:  # the controller's case: the three axes side by side in one sub-step loop (same arithmetic)
+            self._update3(alpha, m, h, hl1, hl2)
+            return
         i = 0
         while i < n:  # while loops: a range object per loop would be allocated on every call
             z1 = z1s[i]
@@ -81,3 +84,44 @@ class LevantDifferentiator:
             z1s[i] = z1
             z2s[i] = z2
             i += 1
+
+    def _update3(self, alpha: list[float] | tuple[float, ...], m: int, h: float, hl1: float, hl2: float) -> None:
+        """:meth:`update` for three channels: each sub-step advances x, y, θ in turn (each channel's operations and
+        their order are those of the general loop, so the result is the same bits); a third of the loop overhead."""
+        sqrt = math.sqrt
+        z1s, z2s = self.zeta1, self.zeta2
+        a0, a1, a2 = alpha[0], alpha[1], alpha[2]
+        p0, p1, p2 = z1s[0], z1s[1], z1s[2]  # ζ1 per axis
+        q0, q1, q2 = z2s[0], z2s[1], z2s[2]  # ζ2 per axis
+        j = 0
+        while j < m:
+            j += 1
+            e = p0 - a0  # eq. 19
+            if e > 0.0:
+                p0 += h * q0 - hl1 * sqrt(e)
+                q0 -= hl2
+            elif e < 0.0:
+                p0 += h * q0 + hl1 * sqrt(-e)
+                q0 += hl2
+            else:
+                p0 += h * q0
+            e = p1 - a1
+            if e > 0.0:
+                p1 += h * q1 - hl1 * sqrt(e)
+                q1 -= hl2
+            elif e < 0.0:
+                p1 += h * q1 + hl1 * sqrt(-e)
+                q1 += hl2
+            else:
+                p1 += h * q1
+            e = p2 - a2
+            if e > 0.0:
+                p2 += h * q2 - hl1 * sqrt(e)
+                q2 -= hl2
+            elif e < 0.0:
+                p2 += h * q2 + hl1 * sqrt(-e)
+                q2 += hl2
+            else:
+                p2 += h * q2
+        z1s[0], z1s[1], z1s[2] = p0, p1, p2
+        z2s[0], z2s[1], z2s[2] = q0, q1, q2
