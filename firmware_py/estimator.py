@@ -29,11 +29,9 @@ from collections.abc import Sequence
 
 import numpy as np
 
-from firmware_py.model import _COS_A, _SIN_A, RobotParams, input_matrix, wheel_matrix
+from firmware_py.model import _CA1, _CA2, _SA1, _SA2, RobotParams, input_matrix, wheel_matrix
 
 TWO_PI = 2.0 * math.pi
-# cos, sin of the wheel angles α_1, α_2 as module floats (α_0 = 0); a tuple subscript per use costs more
-_CA1, _SA1, _CA2, _SA2 = _COS_A[1], _SIN_A[1], _COS_A[2], _SIN_A[2]
 
 FloatSeq = Sequence[float] | np.ndarray
 

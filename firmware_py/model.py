@@ -21,6 +21,8 @@ import numpy as np
 WHEEL_ANGLES = (0.0, 2.0 * math.pi / 3.0, 4.0 * math.pi / 3.0)
 _COS_A = tuple(math.cos(a) for a in WHEEL_ANGLES)
 _SIN_A = tuple(math.sin(a) for a in WHEEL_ANGLES)
+# the same as module floats for the hot paths (a tuple subscript per use costs more)
+_CA1, _SA1, _CA2, _SA2 = _COS_A[1], _SIN_A[1], _COS_A[2], _SIN_A[2]
 
 
 @dataclass(frozen=True)
@@ -210,10 +212,10 @@ class ReducedModel:
         c = self._gi_w * u2
         # sin(θ+α) = sθ cα + cθ sα ; cos(θ+α) = cθ cα − sθ sα
         s0, c0 = st, ct
-        s1 = st * _COS_A[1] + ct * _SIN_A[1]
-        c1 = ct * _COS_A[1] - st * _SIN_A[1]
-        s2 = st * _COS_A[2] + ct * _SIN_A[2]
-        c2 = ct * _COS_A[2] - st * _SIN_A[2]
+        s1 = st * _CA1 + ct * _SA1
+        c1 = ct * _CA1 - st * _SA1
+        s2 = st * _CA2 + ct * _SA2
+        c2 = ct * _CA2 - st * _SA2
         return (
             gx * (-s0 * u0 + c0 * u1) + c,
             gx * (-s1 * u0 + c1 * u1) + c,
@@ -223,10 +225,10 @@ class ReducedModel:
     def g_apply(self, theta: float, t0: float, t1: float, t2: float) -> tuple[float, float, float]:
         """G(θ) τ = [−b1 Σ sin(θ+α_i) τ_i, b1 Σ cos(θ+α_i) τ_i, b2 Σ τ_i] (eq. 6)."""
         st, ct = math.sin(theta), math.cos(theta)
-        s1 = st * _COS_A[1] + ct * _SIN_A[1]
-        c1 = ct * _COS_A[1] - st * _SIN_A[1]
-        s2 = st * _COS_A[2] + ct * _SIN_A[2]
-        c2 = ct * _COS_A[2] - st * _SIN_A[2]
+        s1 = st * _CA1 + ct * _SA1
+        c1 = ct * _CA1 - st * _SA1
+        s2 = st * _CA2 + ct * _SA2
+        c2 = ct * _CA2 - st * _SA2
         b1 = self.b1
         return (
             -b1 * (st * t0 + s1 * t1 + s2 * t2),
