@@ -58,8 +58,9 @@ def test_replay_reproduces_the_loops_estimates(hil_log, tmp_path: Path) -> None:
     for c in ("est_x", "est_y", "est_theta", "est_vx", "est_vy", "est_omega"):
         err = np.abs(rp[idx, col[c]] - tr[c]).max()
         assert err < est_tol, (c, err)
-    # DJI commands are int16 currents: 20 A / 16384 per step × 0.3/19.2 N·m/A × 19.2 = 0.37 mN·m at the wheel
-    tol = 1e-6 if cfg.motors.protocol == "odrive" else 0.5 * 20 / 16384 * 0.3 + 1e-9
+    # DJI commands are int16 currents: 20 A / 16384 per step × 0.3/19.2 N·m/A × 19.2 = 0.37 mN·m at the wheel,
+    # rounded toward zero since c529852 (never more than asked): up to one step below the command
+    tol = 1e-6 if cfg.motors.protocol == "odrive" else 20 / 16384 * 0.3 + 1e-9
     for j in range(3):
         err = np.abs(rp[idx, col[f"tau{j + 1}"]] - tr[f"tau{j + 1}"]).max()
         assert err <= tol, (j, err)
@@ -126,8 +127,8 @@ def test_decode_command_inverts_send_torques(protocol: str) -> None:
             if n == 0b111:
                 break
     assert n == 0b111  # every wheel's command decoded (ODrive: one frame each; DJI: one frame for all three)
-    # ODrive: float32; DJI: int16 current, 0.37 mN·m per step at the wheel (see above)
-    np.testing.assert_allclose(out, tau, atol=1e-7 if protocol == "odrive" else 0.5 * 20 / 16384 * 0.3 + 1e-9)
+    # ODrive: float32; DJI: int16 current, 0.37 mN·m per step at the wheel, rounded toward zero (see above)
+    np.testing.assert_allclose(out, tau, atol=1e-7 if protocol == "odrive" else 20 / 16384 * 0.3 + 1e-9)
     # a frame that is not one of the protocol's torque commands is rejected, nothing written
     p = get_protocol(protocol)
     p.configure(wheel_configs(cfg))
