@@ -212,3 +212,44 @@ def test_lockstep_hil_with_angles_only(protocol: str, tmp_path) -> None:
         err[use_speed] = m["estimator"]["velocity_rms_error"]
     assert max(err[False]) < 1e-2, err
     assert err[False] != err[True]
+
+
+@pytest.mark.parametrize("use_speed", [True, False])
+def test_shortcuts_shared_and_steady_covariance_stay_filterpys(use_speed: bool) -> None:
+    # the two shortcuts of WheelStateEstimator on a sequence that takes every path: a fixed 1 ms period with every
+    # wheel fresh (one shared covariance, then its steady state reused), a changed period (F, B, Q rebuilt), a
+    # repeated reading (dt = 0), one wheel's 30-frame gap (a covariance per wheel), all three silent for 10 frames
+    # (shared, predict only) — agreeing with filterpy after every update within 1e-12, as the random test
+    opts = {"encoder_cpr": 8192, "angle_sigma": 0.002, "accel_psd": 2.0}
+    ours = WheelStateEstimator(PAPER, **opts)
+    ref = FilterpyWheelEstimator(PAPER, **opts)
+    rng = np.random.default_rng(7)
+    zeros = [0.0, 0.0, 0.0]
+    ours.start(zeros, [0.5, -0.3, 0.2], zeros if use_speed else None)
+    ref.start(zeros, [0.5, -0.3, 0.2], zeros if use_speed else None)
+    all_fresh, one_gap, none = [True] * 3, [True, False, True], [False] * 3
+    # (each change right after a stretch of steady-state updates, where a shortcut kept too long would show)
+    plan = ([(1e-3, all_fresh)] * 1500 + [(1.2e-3, all_fresh)] * 1500 + [(0.0, all_fresh)] + [(1.2e-3, all_fresh)] * 800
+            + [(1.2e-3, one_gap)] * 30 + [(1.2e-3, all_fresh)] * 300 + [(1.2e-3, none)] * 10
+            + [(1.2e-3, all_fresh)] * 300)
+    phi = np.zeros(3)
+    steady_before_gap = 0.0
+    for k, (dt, fresh) in enumerate(plan):
+        phi += dt * np.array([1.0, -2.0, 0.5])
+        angles = (phi + rng.normal(0.0, 1e-3, 3)).tolist()
+        speeds = (np.array([1.0, -2.0, 0.5]) + rng.normal(0.0, 0.05, 3)).tolist() if use_speed else None
+        tau = rng.uniform(-0.5, 0.5, 3).tolist()
+        ours.update(dt, angles, speeds, tau, fresh)
+        ref.update(dt, angles, speeds, tau, fresh)
+        xs = max(1.0, float(np.abs(ref.x).max()))
+        assert_close(ours.x, ref.x, xs, "x = [φ, ω]", k)
+        assert_close(ours.angle_meas, ref.angle_meas, xs, "unwrapped measured angle", k)
+        for i in range(3):
+            assert_close(ours.P[i], ref.P[i], float(np.abs(ref.P[i]).max()), f"P of wheel {i}", k)
+        if k == 1499:
+            steady_before_gap = ours.steady_updates
+    # the shortcuts were taken: over half of the first 1500 updates reused the steady state (measured: 813 with the
+    # speed fused, more angle only), and the gap split the wheels
+    assert steady_before_gap > 750, steady_before_gap
+    assert ours.shared_updates + ours.steady_updates < ours.updates  # some updates ran per wheel
+    assert ours.rebuilds == 1.0
