@@ -14,7 +14,7 @@ from __future__ import annotations
 
 from typing import Any
 
-__all__ = ["carry_forward", "max_reading_age"]
+__all__ = ["carry_forward", "carry_speeds", "max_reading_age"]
 
 
 def max_reading_age(Ts: float) -> float:
@@ -22,13 +22,21 @@ def max_reading_age(Ts: float) -> float:
     return max(5.0 * Ts, 0.005)
 
 
+def carry_speeds(est: Any) -> Any:
+    """The speeds that carry the angles forward: None — the drives' own (``estimator.use_speed: true``) — or,
+    with ``use_speed: false`` (the drive's speed is not trusted), the filters' latest speed estimates (a list the
+    estimator updates in place)."""
+    return None if getattr(est, "use_speed", True) else getattr(est.wheels, "omega_l", None)
+
+
 def carry_forward(angle: Any, speed: Any, stamp: Any, fresh: Any, t_now: float, max_age: float,
-                  angle_now: Any, speed_now: Any, fuse: Any) -> None:
+                  angle_now: Any, speed_now: Any, fuse: Any, carry: Any = None) -> None:
     """Fill ``angle_now``, ``speed_now``, ``fuse`` (per wheel, in place) for a cycle estimating at ``t_now``.
 
     ``angle``, ``speed``, ``stamp``, ``fresh``: the latest reading per wheel (numpy arrays of
     :class:`drivers.wheel.WheelFeedback`; ``stamp`` on the clock of ``t_now``). A reading ``0 ≤ age < max_age``
-    old is carried to ``t_now``; ``fuse[i]``: wheel i's reading is fresh and young enough to fuse. Allocates
+    old is carried to ``t_now`` at its own speed, or at ``carry[i]`` (:func:`carry_speeds`); ``speed_now`` is
+    the drives' speed as read; ``fuse[i]``: wheel i's reading is fresh and young enough to fuse. Allocates
     nothing (element reads by ``.item``, a while loop: the loop's hot path calls it).
     """
     n = len(angle_now)
@@ -36,9 +44,11 @@ def carry_forward(angle: Any, speed: Any, stamp: Any, fresh: Any, t_now: float, 
     while i < n:
         a = angle.item(i)
         w = speed.item(i)
+        speed_now[i] = w
+        if carry is not None:
+            w = carry[i]
         age = t_now - stamp.item(i)
         ok = 0.0 <= age < max_age
         angle_now[i] = a + w * age if ok else a
-        speed_now[i] = w
         fuse[i] = ok and fresh[i]
         i += 1

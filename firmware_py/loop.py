@@ -32,7 +32,7 @@ from firmware_py.config import Config
 from firmware_py.controllers import Controller
 from firmware_py.controllers.base import N_SIGNALS
 from firmware_py.estimator import StateEstimator
-from firmware_py.fusion import carry_forward, max_reading_age
+from firmware_py.fusion import carry_forward, carry_speeds, max_reading_age
 from firmware_py.safety import SafetySupervisor
 from firmware_py.telemetry import TelemetryRing
 from firmware_py.timing import CLOCKS, DeadlineClock, LoopStats
@@ -161,6 +161,9 @@ class ControlLoop:
         tau, tau_cmd, tau_prev = [0.0] * 3, [0.0] * 3, [0.0] * 3
         last_fb_t, fb_age, axis_error = [0.0] * 3, [0.0] * 3, [0] * 3
         fresh_est = [False] * 3  # realtime: the fresh readings young enough to fuse (at most max_age old)
+        # realtime: the speed that carries a reading's angle to the loop's time — the drive's own, or with
+        # estimator.use_speed false (its speed is not trusted) the filter's latest estimate (fusion.carry_speeds)
+        carry = carry_speeds(est)
         max_age = max_reading_age(Ts)
         fb_angle, fb_speed, fb_stamp, fb_error, fresh = fb.angle, fb.speed, fb.stamp, fb.axis_error, fb.fresh
         # telemetry views, made once (slicing per cycle would make a view object each time)
@@ -250,7 +253,7 @@ class ControlLoop:
                     # reading older than max_age not fused (firmware_py/fusion.py: the rule omr replay applies)
                     t_now = wall()
                     carry_forward(fb_angle, fb_speed, fb_stamp, fresh, t_now, max_age, angle_now, speed,
-                                  fresh_est)
+                                  fresh_est, carry)
                     est.update(t_now - t_est0, angle_now, speed, tau_prev, fresh_est)
                 t_estimated = perf()
                 tau_arr = ctrl.step(t, x1, x2, dt)
@@ -302,6 +305,12 @@ class ControlLoop:
         first = stats.step_s[: min(m, 100)] * 1e6
         timing["first_100_step_us"] = {"p50": float(np.percentile(first, 50)), "max": float(first.max())} \
             if len(first) else {}
+        # how often the wheel filters shared one covariance and how often they reused a steady-state one
+        # (firmware_py.estimator.WheelStateEstimator), counted since the estimator was built
+        w = getattr(est, "wheels", None)
+        if hasattr(w, "steady_updates"):
+            timing["estimator_updates"] = {"all": int(w.updates), "shared": int(w.shared_updates),
+                                           "steady": int(w.steady_updates), "dt_rebuilds": int(w.rebuilds)}
         for j in range(3):
             self.tau_cmd[j], self.tau_prev[j], self.last_fb_t[j], self.fb_age[j] = (
                 tau_cmd[j], tau_prev[j], last_fb_t[j], fb_age[j])

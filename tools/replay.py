@@ -36,7 +36,7 @@ from drivers.canlog import read_can_log
 from drivers.motor_group import MotorGroup
 from drivers.protocol import REJECT_REASONS, get_protocol
 from firmware_py.config import Config
-from firmware_py.fusion import carry_forward, max_reading_age
+from firmware_py.fusion import carry_forward, carry_speeds, max_reading_age
 from firmware_py.results import atomic_open, clear_outputs, write_atomic
 
 #: columns of replay.csv
@@ -91,6 +91,7 @@ def replay_frames(cfg: Config, frames: Iterable[can.Message], source: str = "<fr
         speed_now = np.zeros(n)
         fuse = np.zeros(n, dtype=bool)  # realtime: the fresh readings young enough to fuse
         max_age = max_reading_age(cfg.sim.Ts)
+        carry = carry_speeds(est)  # estimator.use_speed false: the filter's speeds carry the angles, as in the loop
         rows: list[list[float]] = []
         counts = {"frames": 0, "feedback": 0, "status": 0, "commands": 0}
         rejects = [0] * len(REJECT_REASONS)
@@ -125,7 +126,7 @@ def replay_frames(cfg: Config, frames: Iterable[can.Message], source: str = "<fr
                         pass
                     elif realtime:  # the loop's rule (firmware_py/fusion.py): carried by its age, stale not fused
                         carry_forward(fb.angle, fb.speed, fb.stamp, fresh, ts, max_age, angle_now, speed_now,
-                                      fuse)
+                                      fuse, carry)
                         est.update(t, angle_now, speed_now, tau_in_force, fuse)
                     else:
                         est.update(t, fb.angle, fb.speed, tau_in_force, fresh)
