@@ -7,8 +7,10 @@ under User-Mode Linux where imports are many times slower.
 from __future__ import annotations
 
 import contextlib
+import gc
 import signal
 import threading
+from collections.abc import Iterator
 from dataclasses import replace
 from pathlib import Path
 from typing import Any
@@ -76,7 +78,8 @@ def run_plant(cfg: Config, bus_kind: str, channel: str, protocol: str, clock: st
                         plant.lockstep_serve(expected_frames=_torque_frames(cfg, protocol), stop=stop)
                     else:  # SCHED_FIFO as the loop's, one priority below (config loop.sched_fifo, loop.priority)
                         fifo = cfg.loop.priority - 1 if cfg.loop.sched_fifo and cfg.loop.priority > 1 else None
-                        plant.run_realtime(stop, duration, fifo_priority=fifo)
+                        with _no_gc_pass(cfg.loop.gc_freeze):
+                            plant.run_realtime(stop, duration, fifo_priority=fifo)
             finally:
                 timer.cancel()
                 if log is not None:
@@ -93,3 +96,26 @@ def _torque_frames(cfg: Config, protocol: str) -> int:
     p = get_protocol(protocol)
     p.configure(wheel_configs(replace(cfg, motors=replace(cfg.motors, protocol=protocol))))
     return len(p.cycle_frames()[0])
+
+
+@contextlib.contextmanager
+def _no_gc_pass(freeze: bool) -> Iterator[None]:
+    """While the realtime plant runs, no pass of the cyclic garbage collector (``loop.gc_freeze``, as the loop).
+
+    A generation-2 collection of this process's ≈ 37 000 tracked objects took 18.5 ms on the project's VM: the
+    drives then answer nothing for that long, which a 20 ms feedback timeout reports as ``stale_feedback`` (seen at
+    t ≈ 13.7 s of a 20 s ``omr hil --bus socketcand`` run, where the first full collection fell). What the plant
+    makes per step is acyclic and freed by reference counting.
+    """
+    was = gc.isenabled()
+    if freeze:
+        gc.collect()
+        gc.freeze()
+        gc.disable()
+    try:
+        yield
+    finally:
+        if freeze:
+            gc.unfreeze()
+            if was:
+                gc.enable()
