@@ -13,6 +13,7 @@ Every log is written under its partial name and renamed when complete (:class:`f
 
 from __future__ import annotations
 
+import abc
 from pathlib import Path
 from types import TracebackType
 from typing import Any
@@ -26,9 +27,12 @@ from firmware_py.results import CanLog
 from hil.inproc_bus import FrameLog
 
 
-class _Stoppable:
-    def stop(self) -> str | None:  # pragma: no cover - overridden
-        raise NotImplementedError
+class _Stoppable(abc.ABC):
+    """A HIL CAN log: ``stop()`` ends it and says why it is incomplete (None: complete); a context manager."""
+
+    @abc.abstractmethod
+    def stop(self) -> str | None:
+        """End the log (idempotent); why it is incomplete, or None."""
 
     def __enter__(self) -> _Stoppable:
         return self
