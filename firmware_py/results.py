@@ -94,31 +94,30 @@ def atomic_open(path: str | os.PathLike[str], mode: str = "w", **kw: Any) -> Ite
     assert "w" in mode or "x" in mode, mode
     if "b" not in mode:
         kw.setdefault("encoding", "utf-8")
-    target = Path(path)
-    tmp = partial_path(target)
-    try:
-        with open(tmp, mode, **kw) as fh:
-            yield fh
-            fh.flush()
-            os.fsync(fh.fileno())
-        os.replace(tmp, target)
-    except BaseException as e:
-        with contextlib.suppress(OSError):
-            tmp.unlink()
-        if isinstance(e, OSError):
-            raise OutputError(os_error_message(target, e)) from None
-        raise
+    with _into_place(Path(path)) as tmp, open(tmp, mode, **kw) as fh:
+        yield fh
+        fh.flush()
+        os.fsync(fh.fileno())
 
 
 def write_atomic(path: str | os.PathLike[str], write: Callable[[Path], Any]) -> Path:
     """Call ``write(partial_path)`` (a writer that takes a file name: matplotlib, numpy), then rename the
     result to ``path``; as :func:`atomic_open` on failure. Returns ``path``."""
     target = Path(path)
-    tmp = partial_path(target)
-    try:
+    with _into_place(target) as tmp:
         write(tmp)
         with open(tmp, "rb+") as fh:
             os.fsync(fh.fileno())
+    return target
+
+
+@contextlib.contextmanager
+def _into_place(target: Path) -> Iterator[Path]:
+    """The partial name of ``target``, renamed to it when the block ends without an exception; on any failure
+    the partial file is removed and an OSError becomes an :class:`OutputError` naming ``target``."""
+    tmp = partial_path(target)
+    try:
+        yield tmp
         os.replace(tmp, target)
     except BaseException as e:
         with contextlib.suppress(OSError):
@@ -126,7 +125,6 @@ def write_atomic(path: str | os.PathLike[str], write: Callable[[Path], Any]) -> 
         if isinstance(e, OSError):
             raise OutputError(os_error_message(target, e)) from None
         raise
-    return target
 
 
 def clear_outputs(folder: Path, patterns: Iterable[str] = RUN_OUTPUTS, keep: Iterable[Path] = ()) -> list[Path]:
