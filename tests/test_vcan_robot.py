@@ -11,7 +11,7 @@ the verdicts never depend on the processes under test having written their logs.
   for 4 s within all constraints (the plant's true state, from its log) and stops cleanly: the last torque
   commands zero, the ODrive axes IDLE (their own heartbeats say so).
 * A bring-up failure — a node missing, a node in error — is exit 1 naming the wheel and node.
-* SIGHUP (ODrive, DJI) and SIGTERM (ODrive) during a run: zero torque on the bus within 2 periods (plus a
+* SIGHUP (ODrive, DJI) and SIGTERM (ODrive) during a run: zero torque on the bus within 2 periods of kill(2) (plus a
   stall the loop measured itself), results written, exit 1: the same outcome for both signals.
 * Stage by stage (bring-up, first cycle, mid-run, writing results), fail or signal ``omr run`` and read the bus:
   zero torque then IDLE for every armed axis.
@@ -309,6 +309,7 @@ def test_a_signal_during_a_run_stops_it_at_once_with_results(tmp_path, recorder,
                 time.sleep(0.1)
             t_sig = time.time()  # the kernel's frame timestamps are on this clock
             proc.send_signal(sig)
+            t_sent = time.time()  # kill(2) has returned: the signal is pending in omr run
             stdout, _ = proc.communicate(timeout=60)
         finally:
             if proc.poll() is None:
@@ -318,11 +319,17 @@ def test_a_signal_during_a_run_stops_it_at_once_with_results(tmp_path, recorder,
     m = json.loads((out / "blf-dsc" / "metrics.json").read_text())
     assert m["safety"]["stop_reason"] == "signal" and sig.name in m["safety"]["stop_detail"], m["safety"]
     assert (out / "blf-dsc" / "trace.csv").stat().st_size > 0 and (out / "blf-dsc" / "can.blf").is_file()
-    latency = _torque_zero_time(msgs, protocol) - t_sig
+    # The promise is measured from the moment kill(2) returned, when the signal is pending in omr run. Reading
+    # the clock and sending are two steps of this process, which on the guest's one CPU may wait tens of ms
+    # between them behind the SCHED_FIFO processes (omr run, omr plant) and the recorder's thread (CI once saw
+    # 48 ms): that gap is the test's own scheduling, reported and bounded loosely, not the runtime's latency.
+    t_zero = _torque_zero_time(msgs, protocol)
+    latency, sending = t_zero - t_sent, t_sent - t_sig
     stall = m["loop"]["jitter_us"]["max"] * 1e-6
-    print(f"\n{protocol} {sig.name}: zero torque {latency * 1e3:.1f} ms after the signal "
-          f"(period {cfg.sim.Ts * 1e3:g} ms, worst stall {stall * 1e3:.1f} ms)")
-    assert latency <= 2 * cfg.sim.Ts + stall + 5e-3, (latency, stall)
+    print(f"\n{protocol} {sig.name}: zero torque {latency * 1e3:.1f} ms after the signal was sent "
+          f"(period {cfg.sim.Ts * 1e3:g} ms, worst stall {stall * 1e3:.1f} ms; sending it took {sending * 1e3:.1f} ms)")
+    assert latency <= 2 * cfg.sim.Ts + stall + 5e-3, (latency, stall, sending)
+    assert t_zero - t_sig <= 1.0, (t_zero - t_sig, sending)  # at once by any measure: 1 s of a 60 s run
     assert stopcheck.left_safe(msgs, protocol, NODES[protocol]) == dict.fromkeys(NODES[protocol], "ok")
 
 
