@@ -329,6 +329,9 @@ class HILConfig:
     plant_with_loop: bool = param(False, "realtime in-process plant: its thread on the loop's CPU (loop.cpus, or the "
                                   "last CPU the process may use; both pinned for the run): a stall of that CPU then "
                                   "stalls both and is credited as the loop's own gap, at the cost of sharing it")
+    pin_threads: bool = param(True, "realtime in-process plant on its own CPU (plant_with_loop false): the loop "
+                              "pinned to loop.cpus (or the last CPU the process may use), the plant's thread to the "
+                              "other CPUs, so that neither migrates onto the other's caches; no effect on one CPU")
     switch_interval_s: float = param(0.0005, "realtime in-process plant: sys.setswitchinterval while the loop runs "
                                      "(the longest a thread waits for the GIL held by the other)", "s", gt=0, le=0.1)
     virtual_bus: str = param(

@@ -162,11 +162,18 @@ def run_hil(cfg: Config, o: HILOptions) -> tuple[dict[str, Any], int]:
             stack.callback(_end_process, proc)
 
         lockstep_plant = plant if plant is not None and lockstep else None
-        loop_cpus: list[int] | None = None
-        if plant is not None and not lockstep and cfg.hil.plant_with_loop:
-            # the plant's thread on the loop's CPU: a stall of that CPU stalls both (credited as the loop's gap)
-            loop_cpus = list(cfg.loop.cpus) or [sorted(os.sched_getaffinity(0))[-1]]
-            cfg = replace(cfg, loop=replace(cfg.loop, cpus=tuple(loop_cpus)))
+        plant_cpus: list[int] | None = None  # the plant thread's CPUs (None: unchanged)
+        if plant is not None and not lockstep and (cfg.hil.plant_with_loop or cfg.hil.pin_threads):
+            mine = sorted(os.sched_getaffinity(0))
+            loop_cpus = list(cfg.loop.cpus) or mine[-1:]
+            if cfg.hil.plant_with_loop:
+                # the plant's thread on the loop's CPU: a stall of that CPU stalls both (credited as the loop's gap)
+                plant_cpus = loop_cpus
+            else:
+                # the loop on its CPU(s), the plant's thread on the others: neither migrates onto the other's caches
+                plant_cpus = [c for c in mine if c not in loop_cpus] or None
+            if plant_cpus is not None:
+                cfg = replace(cfg, loop=replace(cfg.loop, cpus=tuple(loop_cpus)))
         # a realtime run gets the loop's real-time measures (SCHED_FIFO, …) as on the robot
         runtime = Runtime(cfg, robot_bus, o.controller,
                           after_send=lockstep_plant.lockstep_cycle if lockstep_plant else None,
@@ -179,7 +186,7 @@ def run_hil(cfg: Config, o: HILOptions) -> tuple[dict[str, Any], int]:
             # the GIL handed over within hil.switch_interval_s
             fifo = cfg.loop.priority - 1 if cfg.loop.sched_fifo and cfg.loop.priority > 1 else None
             plant_thread = threading.Thread(target=plant.run_realtime, args=(plant_stop, duration + 120.0),
-                                            kwargs={"fifo_priority": fifo, "cpus": loop_cpus}, daemon=True,
+                                            kwargs={"fifo_priority": fifo, "cpus": plant_cpus}, daemon=True,
                                             name="plant")
             stack.callback(sys.setswitchinterval, sys.getswitchinterval())
             sys.setswitchinterval(cfg.hil.switch_interval_s)

@@ -14,6 +14,11 @@ tree is ``git worktree add --detach /tmp/omr-bench-base-<sha> <sha>``, run with 
   and how the run ended;
 * the plant in its own process through the socketcand hub (``--bus socketcand``), DJI 1 kHz.
 
+The work floor: the estimator's update and the controller's step alone in a process, timed back to back and
+then once per period of a bare 1 kHz SCHED_FIFO loop. Their ratio (the "cold-cycle factor", ≈ 1.5–2 on this VM)
+is what a cycle that follows a sleep costs here whatever the code does: caches, TLB and a vCPU the hypervisor
+may have lent out are cold after 0.8 ms idle. Measured at the start and at the end of the run.
+
 The floor: a bare 1 kHz loop on the same deadline clock with no work at all, SCHED_FIFO (and SCHED_OTHER, what
 an ``omr hil`` loop runs under unless ``loop.sched_fifo`` is set), measured at the start and at the end of the
 run; every miss % is also given as a ratio to the FIFO floor's. A deadline miss is a cycle whose work ended
@@ -95,6 +100,67 @@ def floor(policy: str, duration: float) -> dict[str, Any]:
         "max_gap_ms": float((gaps.max() - 1e-3) * 1e3) if len(gaps) else 0.0,
         "gaps_over_ms": {str(t): int((gaps - 1e-3 > t * 1e-3).sum()) for t in (1, 5, 20, 50)},
     }
+
+
+def work_floor(duration: float) -> dict[str, Any]:
+    """The same work — the controller's step (blf-dsc) and the estimator's update, on hil-dji-1khz.yaml — timed
+    back to back and once per period of a bare 1 kHz SCHED_FIFO loop (the loop's DeadlineClock, its spin), with
+    no plant, no bus and nothing else in the process. On this VM a cycle that follows a sleep runs on cold caches
+    (and a vCPU the hypervisor may have given away): the ratio periodic ÷ back-to-back is that cost, the floor
+    of any in-loop phase figure."""
+    import gc
+
+    import numpy as np
+
+    sys.path.insert(0, str(ROOT))
+    from firmware_py.config import load_config
+    from firmware_py.controllers import CONTROLLERS
+    from firmware_py.runtime import make_estimator
+    from firmware_py.timing import DeadlineClock
+
+    cfg = load_config(ROOT / "config" / "hil-dji-1khz.yaml")
+    ctrl = CONTROLLERS["blf-dsc"](cfg)
+    ctrl.reset()
+    est = make_estimator(cfg)
+    est.reset(cfg.initial.x1, cfg.initial.x2)
+    xd, vd = ctrl.ref.evaluate(0.5)
+    x1, x2 = [v + 1e-3 for v in xd], list(vd)  # near the reference: a full step, no breach
+    angle, speed, tau, fresh = [0.0] * 3, [0.0] * 3, [0.0] * 3, [True] * 3
+    try:
+        os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(50))
+        fifo = "yes"
+    except (PermissionError, OSError) as e:
+        fifo = f"refused ({e})"
+    gc.collect()
+    gc.freeze()
+    gc.disable()
+    perf = time.perf_counter
+    n = max(round(duration * 1000 / 2), 100)
+    res: dict[str, Any] = {"sched_fifo": fifo, "cycles": n}
+    for mode in ("back_to_back", "periodic"):
+        t_c, t_e = np.empty(n), np.empty(n)
+        clock = DeadlineClock(1e-3, spin_s=cfg.loop.spin_s)
+        clock.start()
+        t_est = 0.0
+        for k in range(n):
+            if mode == "periodic":
+                clock.wait()
+            t_est += 1e-3
+            angle[0] = angle[1] = angle[2] = 2.0 * t_est  # the wheels turning at 2 rad/s
+            speed[0] = speed[1] = speed[2] = 2.0
+            t0 = perf()
+            est.update(t_est, angle, speed, tau, fresh)
+            t1 = perf()
+            ctrl.step(0.5, x1, x2, 1e-3)
+            t2 = perf()
+            t_e[k], t_c[k] = t1 - t0, t2 - t1
+        assert not ctrl.breach
+        res[mode] = {"estimate_p50": float(np.percentile(t_e, 50) * 1e6),
+                     "control_p50": float(np.percentile(t_c, 50) * 1e6),
+                     "control_p99": float(np.percentile(t_c, 99) * 1e6)}
+    b, q = res["back_to_back"], res["periodic"]
+    res["ratio_p50"] = (q["estimate_p50"] + q["control_p50"]) / (b["estimate_p50"] + b["control_p50"])
+    return res
 
 
 def run_floor(policy: str, duration: float) -> dict[str, Any]:
@@ -235,10 +301,10 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--outcomes-before", action="store_true", help="the outcomes of the before tree as well")
     ap.add_argument("--runs", type=int, default=5, help="runs per outcome (default 5)")
     ap.add_argument("--json", type=Path, default=None, help="also write every figure here")
-    ap.add_argument("--floor", choices=("fifo", "other"), help=argparse.SUPPRESS)
+    ap.add_argument("--floor", choices=("fifo", "other", "work"), help=argparse.SUPPRESS)
     a = ap.parse_args(argv)
     if a.floor:
-        print(json.dumps(floor(a.floor, a.duration)))
+        print(json.dumps(work_floor(a.duration) if a.floor == "work" else floor(a.floor, a.duration)))
         return 0
     keys = [k for k in a.rows.split(",") if k]
     unknown = set(keys) - {k for k, _, _ in ROWS}
@@ -253,6 +319,7 @@ def main(argv: list[str] | None = None) -> int:
           flush=True)
     report: dict[str, Any] = {"load_start": load, "duration_s": a.duration, "before": str(before), "rows": {}}
     floors = [run_floor("fifo", a.duration), run_floor("other", a.duration)]
+    works = [run_floor("work", a.duration)]
     for key, label, args in ROWS:
         if key not in keys:
             continue
@@ -263,7 +330,9 @@ def main(argv: list[str] | None = None) -> int:
                 print(f"  {key} {name}: {cell(row[name])}", file=sys.stderr, flush=True)
         report["rows"][key] = row
     floors += [run_floor("fifo", a.duration), run_floor("other", a.duration)]
+    works.append(run_floor("work", a.duration))
     report["floors"] = floors
+    report["work_floors"] = works
     report["load_end"] = os.getloadavg()
 
     fifo = [f for f in floors if f.get("policy") == "fifo" and "miss_pct" in f]
@@ -286,6 +355,16 @@ def main(argv: list[str] | None = None) -> int:
                    f"{f['misses']} ({f['miss_pct']:.2f} %) | lateness p99 {f['lateness_p99_us']:.0f} µs | "
                    f"max gap {f['max_gap_ms']:.1f} ms | gaps > 1/5/20/50 ms: "
                    + "/".join(str(v) for v in f["gaps_over_ms"].values()) + " | | | | | |")
+    for w in works:
+        if "error" in w:
+            out.append(f"| work floor: error {w['error'][:60]} |")
+            continue
+        b, q = w["back_to_back"], w["periodic"]
+        out.append(f"| floor: estimator + controller step alone, back to back → once per 1 kHz period "
+                   f"(fifo: {w['sched_fifo']}) | estimate p50 {b['estimate_p50']:.0f} → {q['estimate_p50']:.0f} µs "
+                   f"| control p50 {b['control_p50']:.0f} → {q['control_p50']:.0f} µs | control p99 "
+                   f"{b['control_p99']:.0f} → {q['control_p99']:.0f} µs | cold-cycle factor {w['ratio_p50']:.2f}× "
+                   "| | | | | |")
     est = [report["rows"][k]["after"]["phases_p50"][1] for k in report["rows"]
            if "phases_p50" in report["rows"][k].get("after", {})]
     for key, row in report["rows"].items():
