@@ -14,10 +14,11 @@ tree is ``git worktree add --detach /tmp/omr-bench-base-<sha> <sha>``, run with 
   and how the run ended;
 * the plant in its own process through the socketcand hub (``--bus socketcand``), DJI 1 kHz.
 
-The work floor: the estimator's update and the controller's step alone in a process, timed back to back and
-then once per period of a bare 1 kHz SCHED_FIFO loop. Their ratio (the "cold-cycle factor", ≈ 1.5–2 on this VM)
-is what a cycle that follows a sleep costs here whatever the code does: caches, TLB and a vCPU the hypervisor
-may have lent out are cold after 0.8 ms idle. Measured at the start and at the end of the run.
+The work floor: the estimator's update and the controller's step alone in a process, timed back to back,
+then once per period of a bare 1 kHz SCHED_FIFO loop (and of one that spins through the whole period). Their
+ratio, periodic ÷ back to back (the "cold-cycle factor", 1.7–3.2 on this VM), is what a cycle that follows a
+sleep costs here whatever the code does: caches, TLB and a vCPU the hypervisor may have lent out are cold after
+0.8 ms idle. Measured at the start and at the end of the run.
 
 The floor: a bare 1 kHz loop on the same deadline clock with no work at all, SCHED_FIFO (and SCHED_OTHER, what
 an ``omr hil`` loop runs under unless ``loop.sched_fifo`` is set), measured at the start and at the end of the
@@ -137,13 +138,15 @@ def work_floor(duration: float) -> dict[str, Any]:
     perf = time.perf_counter
     n = max(round(duration * 1000 / 2), 100)
     res: dict[str, Any] = {"sched_fifo": fifo, "cycles": n}
-    for mode in ("back_to_back", "periodic"):
+    # periodic: the loop's own spin (loop.spin_s) before each deadline; periodic_spin: spinning through the
+    # whole period, never sleeping (the vCPU never idles)
+    for mode in ("back_to_back", "periodic", "periodic_spin"):
         t_c, t_e = np.empty(n), np.empty(n)
-        clock = DeadlineClock(1e-3, spin_s=cfg.loop.spin_s)
+        clock = DeadlineClock(1e-3, spin_s=0.95e-3 if mode == "periodic_spin" else cfg.loop.spin_s)
         clock.start()
         t_est = 0.0
         for k in range(n):
-            if mode == "periodic":
+            if mode != "back_to_back":
                 clock.wait()
             t_est += 1e-3
             angle[0] = angle[1] = angle[2] = 2.0 * t_est  # the wheels turning at 2 rad/s
@@ -301,7 +304,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--outcomes-before", action="store_true", help="the outcomes of the before tree as well")
     ap.add_argument("--runs", type=int, default=5, help="runs per outcome (default 5)")
     ap.add_argument("--json", type=Path, default=None, help="also write every figure here")
-    ap.add_argument("--floor", choices=("fifo", "other", "work"), help=argparse.SUPPRESS)
+    ap.add_argument("--floor", choices=("fifo", "other", "work"),
+                    help="measure one floor alone and print its JSON (with --duration)")
     a = ap.parse_args(argv)
     if a.floor:
         print(json.dumps(work_floor(a.duration) if a.floor == "work" else floor(a.floor, a.duration)))
@@ -359,11 +363,12 @@ def main(argv: list[str] | None = None) -> int:
         if "error" in w:
             out.append(f"| work floor: error {w['error'][:60]} |")
             continue
-        b, q = w["back_to_back"], w["periodic"]
+        b, q, sp = w["back_to_back"], w["periodic"], w["periodic_spin"]
         out.append(f"| floor: estimator + controller step alone, back to back → once per 1 kHz period "
-                   f"(fifo: {w['sched_fifo']}) | estimate p50 {b['estimate_p50']:.0f} → {q['estimate_p50']:.0f} µs "
-                   f"| control p50 {b['control_p50']:.0f} → {q['control_p50']:.0f} µs | control p99 "
-                   f"{b['control_p99']:.0f} → {q['control_p99']:.0f} µs | cold-cycle factor {w['ratio_p50']:.2f}× "
+                   f"(→ spinning the whole period) (fifo: {w['sched_fifo']}) | estimate p50 {b['estimate_p50']:.0f} → "
+                   f"{q['estimate_p50']:.0f} ({sp['estimate_p50']:.0f}) µs | control p50 {b['control_p50']:.0f} → "
+                   f"{q['control_p50']:.0f} ({sp['control_p50']:.0f}) µs | control p99 {b['control_p99']:.0f} → "
+                   f"{q['control_p99']:.0f} ({sp['control_p99']:.0f}) µs | cold-cycle factor {w['ratio_p50']:.2f}× "
                    "| | | | | |")
     est = [report["rows"][k]["after"]["phases_p50"][1] for k in report["rows"]
            if "phases_p50" in report["rows"][k].get("after", {})]
