@@ -67,25 +67,32 @@ ROWS: list[tuple[str, str, list[str]]] = [
 # --------------------------------------------------------------------------------------------------
 
 
-def floor(policy: str, duration: float) -> dict[str, Any]:
-    """A 1 kHz loop doing nothing on the loop's own DeadlineClock; SCHED_FIFO 50 if ``policy == 'fifo'``."""
+def _quiet_process(fifo: bool) -> str:
+    """SCHED_FIFO 50 if ``fifo`` (the loop's default priority), the garbage collector frozen and off, as in the
+    loop; returns whether FIFO was granted ("yes", "no", "refused (…)")."""
     import gc
 
+    got = "no"
+    if fifo:
+        try:
+            os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(50))
+            got = "yes"
+        except (PermissionError, OSError) as e:
+            got = f"refused ({e})"
+    gc.collect()
+    gc.freeze()
+    gc.disable()
+    return got
+
+
+def floor(policy: str, duration: float) -> dict[str, Any]:
+    """A 1 kHz loop doing nothing on the loop's own DeadlineClock; SCHED_FIFO 50 if ``policy == 'fifo'``."""
     import numpy as np
 
     sys.path.insert(0, str(ROOT))
     from firmware_py.timing import DeadlineClock, LoopStats
 
-    fifo = "no"
-    if policy == "fifo":
-        try:
-            os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(50))
-            fifo = "yes"
-        except (PermissionError, OSError) as e:
-            fifo = f"refused ({e})"
-    gc.collect()
-    gc.freeze()
-    gc.disable()
+    fifo = _quiet_process(policy == "fifo")
     n = round(duration * 1000)
     stats = LoopStats(n + 10)
     clock = DeadlineClock(1e-3, spin_s=2e-4, stats=stats)
@@ -109,8 +116,6 @@ def work_floor(duration: float) -> dict[str, Any]:
     no plant, no bus and nothing else in the process. On this VM a cycle that follows a sleep runs on cold caches
     (and a vCPU the hypervisor may have given away): the ratio periodic ÷ back-to-back is that cost, the floor
     of any in-loop phase figure."""
-    import gc
-
     import numpy as np
 
     sys.path.insert(0, str(ROOT))
@@ -127,14 +132,7 @@ def work_floor(duration: float) -> dict[str, Any]:
     xd, vd = ctrl.ref.evaluate(0.5)
     x1, x2 = [v + 1e-3 for v in xd], list(vd)  # near the reference: a full step, no breach
     angle, speed, tau, fresh = [0.0] * 3, [0.0] * 3, [0.0] * 3, [True] * 3
-    try:
-        os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(50))
-        fifo = "yes"
-    except (PermissionError, OSError) as e:
-        fifo = f"refused ({e})"
-    gc.collect()
-    gc.freeze()
-    gc.disable()
+    fifo = _quiet_process(True)
     perf = time.perf_counter
     n = max(round(duration * 1000 / 2), 100)
     res: dict[str, Any] = {"sched_fifo": fifo, "cycles": n}
