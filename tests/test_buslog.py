@@ -21,7 +21,7 @@ from typing import ClassVar
 import can
 import pytest
 from can.interfaces.virtual import VirtualBus
-from test_cli_robot import _config
+from test_cli_robot import _config, running
 
 from drivers.canlog import open_can_log, read_can_log
 from firmware_py.buslog import BusLog, LoggedBus
@@ -70,15 +70,8 @@ def _plant(path: Path, channel: str) -> Iterator[PlantSimulator]:
     cfg = load_config(path)
     bus = VirtualBus(channel=channel)  # the drives' end of the wire (python-can's class, not the interface table)
     try:
-        plant = PlantSimulator(cfg, bus, cfg.motors.protocol)
-        stop = threading.Event()
-        th = threading.Thread(target=plant.run_realtime, args=(stop, 120.0), daemon=True)
-        th.start()
-        try:
+        with running(PlantSimulator(cfg, bus, cfg.motors.protocol)) as plant:
             yield plant
-        finally:
-            stop.set()
-            th.join(5.0)
     finally:
         bus.shutdown()
 

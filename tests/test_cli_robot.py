@@ -62,14 +62,21 @@ def _plant(path: Path, channel: str, node_ids: list[int] | None = None, error_on
         plant.record = True
         if error_on is not None:
             plant.emulator.inject_error(error_on, 0x100, persistent=True)
-        stop = threading.Event()
-        th = threading.Thread(target=plant.run_realtime, args=(stop, 120.0), daemon=True)
-        th.start()
-        try:
+        with running(plant):
             yield plant
-        finally:
-            stop.set()
-            th.join(5.0)
+
+
+@contextmanager
+def running(plant: PlantSimulator) -> Iterator[PlantSimulator]:
+    """The plant on the wall clock in a thread of its own (as the drives, powered before the controller)."""
+    stop = threading.Event()
+    th = threading.Thread(target=plant.run_realtime, args=(stop, 120.0), daemon=True)
+    th.start()
+    try:
+        yield plant
+    finally:
+        stop.set()
+        th.join(5.0)
 
 
 @pytest.mark.parametrize("protocol", ["odrive", "dji"])
