@@ -29,6 +29,7 @@ from collections.abc import Sequence
 
 import numpy as np
 
+from firmware_py import kernels
 from firmware_py.model import _CA1, _CA2, _SA1, _SA2, RobotParams, input_matrix, wheel_matrix
 
 TWO_PI = 2.0 * math.pi
@@ -197,7 +198,9 @@ class WheelStateEstimator(_WheelFilterModel):
 
     Parameters
     ----------
-    See :class:`_WheelFilterModel`.
+    compiled : bool
+        Run the shared update in the compiled kernel when it was built (default); False: always the Python.
+    Other parameters: see :class:`_WheelFilterModel`.
 
     Attributes
     ----------
@@ -211,8 +214,11 @@ class WheelStateEstimator(_WheelFilterModel):
         per update).
     """
 
-    def __init__(self, params: RobotParams, **kw: float | int | bool | None) -> None:
+    def __init__(self, params: RobotParams, compiled: bool = True, **kw: float | int | bool | None) -> None:
         super().__init__(params, **kw)  # type: ignore[arg-type]
+        #: the shared update in the compiled kernel (firmware_py/kernels.py), when built and ``compiled``: the
+        #: expressions of :meth:`_update_shared` in the same order, the same bits (tests/test_kernels.py)
+        self._kf3 = kernels.c.kf3_shared if compiled and kernels.c is not None else None
         # F = [[1, dt], [0, 1]], Q = [[q00, q01], [q01, q11]], B_i = [h·Mw_r[i, :], dt·Mw_r[i, :]]
         self._F01 = 0.0
         self._q00 = self._q01 = self._q11 = 0.0
@@ -405,6 +411,10 @@ class WheelStateEstimator(_WheelFilterModel):
     def _update_shared(self, predict: bool, fresh: bool, wheel_angle: FloatSeq, wheel_speed: FloatSeq | None,
                        u0: float, u1: float, u2: float) -> None:
         """The update of the three wheels with one covariance (all fresh, or all stale): see the class."""
+        kf3 = self._kf3
+        if kf3 is not None:
+            kf3(self, predict, fresh, wheel_angle, wheel_speed, u0, u1, u2)  # what follows, in C
+            return
         dt = self._F01
         mode = 0 if not fresh else (1 if wheel_speed is None else 2)
         k00 = k01 = k10 = k11 = 0.0

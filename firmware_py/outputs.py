@@ -16,6 +16,7 @@ import numpy as np
 from drivers.bringup import BringUpResult
 from drivers.motor_group import MotorGroup
 from drivers.protocol import REJECT_REASONS, frame_bits
+from firmware_py import kernels
 from firmware_py.config import Config
 from firmware_py.controllers import SIGNALS
 from firmware_py.controllers.base import N_SIGNALS
@@ -76,6 +77,7 @@ def loop_metrics(
         for j, col in enumerate(("us_collect", "us_estimate", "us_control", "us_send"))
     } if len(ph) else {}
     m["loop"]["clock"] = cfg.loop.clock
+    m["loop"]["kernels"] = kernels.name()  # the controller's arithmetic: "c" (compiled) or "python"
     m["loop"]["wall_s"] = wall_s
     dur = max(len(t) * cfg.sim.Ts if cfg.loop.clock == "lockstep" else wall_s, 1e-9)
     bits = frame_bits(8)

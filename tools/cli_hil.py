@@ -139,7 +139,8 @@ def cmd_hil(a: argparse.Namespace) -> int:
     lp, cn, es, sf = m["loop"], m["can"], m["estimator"], m["safety"]
     print(f"loop: {lp['clock']} {lp['rate_hz']:.0f} Hz, {lp['deadline_misses']} deadline misses, "
           f"jitter p50/p99 {lp['jitter_us']['p50']:.0f}/{lp['jitter_us']['p99']:.0f} µs, "
-          f"step p50/p99 {lp['step_us']['p50']:.0f}/{lp['step_us']['p99']:.0f} µs")
+          f"step p50/p99 {lp['step_us']['p50']:.0f}/{lp['step_us']['p99']:.0f} µs, "
+          f"{lp.get('kernels', 'python')} kernels")
     if lp.get("phase_us"):
         print("step phases p50/p99 µs: " + ", ".join(f"{k} {v['p50']:.0f}/{v['p99']:.0f}"
                                                      for k, v in lp["phase_us"].items()))

@@ -10,6 +10,8 @@ from __future__ import annotations
 
 import math
 
+from firmware_py import kernels
+
 
 def gain_condition_ok(lambda1: float, lambda2: float, C: float) -> bool:
     """Levant's sufficient gain condition for |α̈| ≤ C (eq. 19)."""
@@ -33,14 +35,19 @@ class LevantDifferentiator:
         Euler sub-steps per call of :meth:`update`.
     n : int
         Number of channels (3 for x, y, θ).
+    compiled : bool
+        Run the three-channel sub-steps in the compiled kernel (``firmware_py/kernels.py``) when it was built:
+        the same operations in the same order, the same bits (``tests/test_kernels.py``). False: always the
+        Python below, the reference.
     """
 
-    __slots__ = ("lambda1", "lambda2", "n", "substeps", "zeta1", "zeta2")
+    __slots__ = ("_levant3", "lambda1", "lambda2", "n", "substeps", "zeta1", "zeta2")
 
-    def __init__(self, lambda1: float, lambda2: float, substeps: int = 10, n: int = 3) -> None:
+    def __init__(self, lambda1: float, lambda2: float, substeps: int = 10, n: int = 3, compiled: bool = True) -> None:
         self.lambda1, self.lambda2, self.substeps, self.n = float(lambda1), float(lambda2), int(substeps), n
         self.zeta1 = [0.0] * n
         self.zeta2 = [0.0] * n
+        self._levant3 = kernels.c.levant3 if compiled and kernels.c is not None and n == 3 else None
 
     def reset(self, alpha0: list[float] | tuple[float, ...]) -> None:
         """ζ1(0) = α(0), ζ2(0) = 0 (CONTROL.md §5)."""
@@ -62,7 +69,10 @@ class LevantDifferentiator:
         z1s, z2s = self.zeta1, self.zeta2
         n = self.n
         if n == 3:  # the controller's case: the three axes side by side in one sub-step loop (same arithmetic)
-            self._update3(alpha, m, h, hl1, hl2)
+            if self._levant3 is not None:
+                self._levant3(z1s, z2s, alpha, m, h, hl1, hl2)  # eq. 19, the loop of _update3 in C
+            else:
+                self._update3(alpha, m, h, hl1, hl2)
             return
         i = 0
         while i < n:  # while loops: a range object per loop would be allocated on every call

@@ -1,7 +1,9 @@
 """RBF network F̂_i = Ŵ_iᵀ S(Z) (eq. 16–18) and its σ-modified adaptive law (eq. 29).
 
 S_j(Z) = exp(−‖Z − μ_j‖² / η²), one weight vector Ŵ_i ∈ R^N per output channel, Z = x2.
-All arrays are allocated in the constructor; :meth:`basis`, :meth:`output` and :meth:`adapt` write in place and
+With the compiled kernel (``firmware_py/kernels.py``), the same arithmetic runs in C on the same arrays (bound
+once: ``W``, ``S``, ``F_hat`` are written in place, never rebound). All arrays are allocated in the constructor;
+:meth:`basis`, :meth:`output` and :meth:`adapt` write in place and
 allocate nothing: every numpy call has operands of one shape, or 0-d arrays, or is a matrix product (a
 broadcast ufunc such as ``centres − Z`` would allocate an iterator on every call). The results are the same
 bits as the direct broadcast expressions (``tests/test_blocks.py``).
@@ -10,6 +12,8 @@ bits as the direct broadcast expressions (``tests/test_blocks.py``).
 from __future__ import annotations
 
 import numpy as np
+
+from firmware_py import kernels
 
 
 def diagonal_centres(n: int, lo: float, hi: float, dim: int = 3) -> np.ndarray:
@@ -29,9 +33,14 @@ class RBFNetwork:
         Width η of every node.
     n_out : int
         Output channels (3: one per axis).
+    compiled : bool
+        Do the arithmetic of :meth:`basis`, :meth:`output`, :meth:`adapt` and :meth:`adapt_rows` in the compiled
+        kernel (``firmware_py/kernels.py``) when it was built: the same operations on the same arrays, one loop
+        instead of a numpy call per operation; within 1e-12 of the numpy path (``tests/test_kernels.py``: exp
+        and the dot product's summation order differ by an ulp). False: always numpy, the reference.
     """
 
-    def __init__(self, centres: np.ndarray, eta: float, n_out: int = 3) -> None:
+    def __init__(self, centres: np.ndarray, eta: float, n_out: int = 3, compiled: bool = True) -> None:
         self.centres = np.ascontiguousarray(centres, dtype=float)
         N, dim = self.centres.shape
         self.N, self.dim, self.n_out = N, dim, n_out
@@ -58,6 +67,10 @@ class RBFNetwork:
         self._rows_col = np.zeros((n_out, 1))
         self._ones_row = np.ones((1, N))
         self._keep = np.empty((n_out, N))
+        self._s3 = np.zeros(n_out)  # adapt3 / adapt_rows3 on the numpy path: the floats, copied in
+        self._keep3 = np.ones((n_out, 1))
+        self._core = (kernels.c.RBFCore(self.centres, self.W, self.S, self.F_hat, self.neg_inv_eta2)
+                      if compiled and kernels.c is not None and n_out == 3 and dim <= 16 else None)
 
     def reset(self, W0: float = 0.0) -> None:
         self.W.fill(W0)
@@ -66,6 +79,10 @@ class RBFNetwork:
 
     def basis(self, Z: np.ndarray | list[float]) -> np.ndarray:
         """S(Z) into ``self.S`` (eq. 17): S_j = exp(−‖Z − μ_j‖² / η²)."""
+        core = self._core
+        if core is not None and type(Z) is list:
+            core.basis(Z)  # the arithmetic below, in C
+            return self.S
         z, dim = self._z, self.dim
         k = 0
         while k < dim:  # (no range object: nothing allocated)
@@ -90,6 +107,10 @@ class RBFNetwork:
 
     def output(self) -> np.ndarray:
         """F̂ = Ŵᵀ S into ``self.F_hat`` (eq. 18); call :meth:`basis` first."""
+        core = self._core
+        if core is not None:
+            core.output()
+            return self.F_hat
         np.dot(self.W, self.S, out=self.F_hat)
         return self.F_hat
 
@@ -126,3 +147,25 @@ class RBFNetwork:
         np.dot(keep, self._ones_row, out=self._keep)  # keep_i in every column of row i (exact)
         np.multiply(self.W, self._keep, out=self.W)
         np.add(self.W, dW, out=self.W)
+
+    def adapt3(self, s: list[float], Gamma: float, sigma: float, dt: float) -> None:
+        """:meth:`adapt` for three channels, ``s`` as three floats (the controller's case); allocates nothing."""
+        core = self._core
+        if core is not None:
+            keep = 1.0 - dt * Gamma * sigma  # the bits of the numpy path's _k_decay
+            core.adapt(dt * Gamma, s[0], s[1], s[2], keep, keep, keep)  # eq. 29, in C
+            return
+        a = self._s3
+        a[0], a[1], a[2] = s[0], s[1], s[2]
+        self.adapt(a, Gamma, sigma, dt)
+
+    def adapt_rows3(self, s: list[float], keep: list[float], Gamma: float, dt: float) -> None:
+        """:meth:`adapt_rows` for three channels, ``s`` and ``keep`` as three floats each; allocates nothing."""
+        core = self._core
+        if core is not None:
+            core.adapt(dt * Gamma, s[0], s[1], s[2], keep[0], keep[1], keep[2])  # eq. 29 per channel, in C
+            return
+        a, k = self._s3, self._keep3
+        a[0], a[1], a[2] = s[0], s[1], s[2]
+        k[0, 0], k[1, 0], k[2, 0] = keep[0], keep[1], keep[2]
+        self.adapt_rows(a, k, Gamma, dt)

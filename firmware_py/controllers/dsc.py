@@ -69,9 +69,9 @@ class DSCController(Controller):
         self._qd = [0.0] * 3  # x2 as floats (the network's input Z)
         self._Fh = [0.0] * 3  # F̂ as floats
         o = _O["s"]
-        self._s_arr = self.signals[o : o + 3]  # s as an array view for the vectorised adaptive law
-        self._s_dz = np.zeros(3)  # dead zone: s_i where |s_i| > δ_i, else 0
-        self._leak = np.ones((3, 1))  # dead zone: per channel 1 − Ts Γ σ where |s_i| > δ_i, else 1 (frozen)
+        self._s_arr = self.signals[o : o + 3]  # s in the signals (written once per step)
+        self._s_dz = [0.0] * 3  # dead zone: s_i where |s_i| > δ_i, else 0
+        self._leak = [1.0] * 3  # dead zone: per channel 1 − Ts Γ σ where |s_i| > δ_i, else 1 (frozen)
         self.rho = self.rho0
         self._first = True
 
@@ -167,7 +167,7 @@ class DSCController(Controller):
         if self.dead_zone:
             st = self._adapt_dead_zone(s, eps, Ts)
         else:
-            self.net.adapt(self._s_arr, self.Gamma, self.sigma, Ts)  # dŴ_i/dt = Γ (S s_i − σ Ŵ_i)
+            self.net.adapt3(s, self.Gamma, self.sigma, Ts)  # dŴ_i/dt = Γ (S s_i − σ Ŵ_i)
         rho = rho + Ts * self.gamma_rho * (st - self.sigma_rho * rho)  # dρ̂/dt = γ_ρ (Σ s tanh(s/ε) − σ_ρ ρ̂)
         rmax = self.rho_max
         if rmax is not None:  # projection of ρ̂ onto [0, rho_max] (CONTROL.md §7; not in the paper)
@@ -215,12 +215,12 @@ class DSCController(Controller):
                 sd = si + di
             else:
                 sw[i - 1] = 0.0
-                leak[i - 1, 0] = 1.0
+                leak[i - 1] = 1.0
                 continue
             st += sd * tanh(sd / eps)
             sw[i - 1] = si
-            leak[i - 1, 0] = keep
-        self.net.adapt_rows(sw, leak, self.Gamma, Ts)
+            leak[i - 1] = keep
+        self.net.adapt_rows3(sw, leak, self.Gamma, Ts)
         return st
 
     def _log(self, xd: tuple[float, ...], vd: tuple[float, ...]) -> None:

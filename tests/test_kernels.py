@@ -1,0 +1,192 @@
+"""The compiled kernels (firmware_py/_kernels.c) against the pure-Python blocks they stand in for.
+
+The differentiator's kernel is the same operations in the same order: the same bits. The RBF network's is within
+1e-12 of numpy's (exp from the C library, and the dot product summed in its own order: an ulp apart). A closed
+loop run with and without them ends within 1e-10 of each logged signal's range (measured: 4e-14).
+
+Where the kernels were not built (no C compiler at install), these tests skip — unless OMR_REQUIRE_KERNELS=1
+(``.ci/run`` sets it), where a missing build is a failure.
+"""
+
+from __future__ import annotations
+
+import math
+import os
+import random
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from firmware_py import kernels
+from firmware_py.blocks.differentiator import LevantDifferentiator
+from firmware_py.blocks.rbf import RBFNetwork, diagonal_centres
+from firmware_py.config import load_config
+from firmware_py.controllers import make_controller
+
+ROOT = Path(__file__).resolve().parents[1]
+
+needs_kernels = pytest.mark.skipif(
+    kernels.c is None and os.environ.get("OMR_REQUIRE_KERNELS", "") in ("", "0"),
+    reason="firmware_py._kernels was not built (no C compiler at install?), or OMR_PURE_PYTHON is set",
+)
+
+
+def test_the_kernels_are_built_where_ci_requires_them() -> None:
+    if os.environ.get("OMR_REQUIRE_KERNELS", "") in ("", "0"):
+        pytest.skip("OMR_REQUIRE_KERNELS is not set (CI sets it)")
+    assert kernels.c is not None, "firmware_py._kernels is missing: `pip install -e .` did not compile it"
+    assert kernels.name() == "c"
+
+
+def test_omr_pure_python_turns_the_kernels_off() -> None:
+    code = "from firmware_py import kernels; print(kernels.name())"
+    env = {**os.environ, "OMR_PURE_PYTHON": "1"}
+    out = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True, check=True)
+    assert out.stdout.strip() == "python"
+
+
+@needs_kernels
+@pytest.mark.parametrize("m", [1, 10, 37])
+def test_levant_kernel_is_the_python_bit_for_bit(m: int) -> None:
+    rng = random.Random(m)
+    fast = LevantDifferentiator(30.0, 200.0, m)
+    ref = LevantDifferentiator(30.0, 200.0, m, compiled=False)
+    assert fast._levant3 is not None and ref._levant3 is None
+    alpha = [0.3, -0.2, 0.05]
+    fast.reset(alpha)
+    ref.reset(alpha)
+    for k in range(3000):
+        for i in range(3):
+            alpha[i] += rng.gauss(0.0, 0.01)
+        if k % 97 == 0:  # e == 0 exactly on one axis: the branch with no sign
+            fast.zeta1[1] = ref.zeta1[1] = alpha[1]
+        Ts = 1e-3 * (1 + (k % 5 == 0))  # a longer period now and then (more sub-steps from the caller)
+        sub = m * (2 if Ts > 1e-3 else 1)
+        fast.update(alpha, Ts, sub)
+        ref.update(alpha, Ts, sub)
+        assert fast.zeta1 == ref.zeta1 and fast.zeta2 == ref.zeta2, k
+    assert all(type(v) is float for v in fast.zeta1 + fast.zeta2)
+
+
+@needs_kernels
+def test_levant_kernel_rejects_what_it_cannot_read() -> None:
+    d = LevantDifferentiator(30.0, 200.0, 10)
+    with pytest.raises(TypeError):
+        d.update(np.zeros(3), 1e-3)  # an array, not a list or tuple of floats
+    with pytest.raises(TypeError):
+        d.update([0.0, 0.0], 1e-3)
+
+
+@needs_kernels
+@pytest.mark.parametrize("seed", [0, 1, 2])
+def test_rbf_kernel_is_numpy_within_1e_12(seed: int) -> None:
+    rng = np.random.default_rng(seed)
+    centres = diagonal_centres(10, -1.0, 1.0) if seed == 0 else rng.normal(size=(7 + seed, 3))
+    fast, ref = RBFNetwork(centres, 4.0), RBFNetwork(centres, 4.0, compiled=False)
+    assert fast._core is not None and ref._core is None
+    W0 = rng.normal(size=fast.W.shape)
+    fast.W[:] = W0
+    ref.W[:] = W0
+    for k in range(500):
+        Z = list(rng.normal(scale=2.0, size=3))
+        s = list(rng.normal(size=3))
+        np.testing.assert_allclose(fast.basis(Z), ref.basis(np.array(Z)), rtol=1e-12, atol=0)
+        np.testing.assert_allclose(fast.output(), ref.output(), rtol=1e-12, atol=1e-15)
+        if k % 2:
+            fast.adapt3(s, 2.0, 0.1, 1e-3)
+            ref.adapt3(s, 2.0, 0.1, 1e-3)
+        else:
+            keep = [1.0 - 1e-3 * 2.0 * 0.1 if v > 0 else 1.0 for v in s]  # the dead zone's frozen channels
+            s_dz = [v if v > 0 else 0.0 for v in s]
+            fast.adapt_rows3(s_dz, keep, 2.0, 1e-3)
+            ref.adapt_rows3(s_dz, keep, 2.0, 1e-3)
+        np.testing.assert_allclose(fast.W, ref.W, rtol=1e-12, atol=1e-15)
+    assert np.abs(fast.W - W0).max() > 1e-3  # the weights did move
+
+
+@needs_kernels
+def test_rbf_adapt_kernel_is_the_numpy_arithmetic_exactly() -> None:
+    # the adaptive law has no exp and no sum: the same products and sums, the same bits
+    rng = np.random.default_rng(5)
+    fast, ref = RBFNetwork(diagonal_centres(10, -1, 1), 4.0), RBFNetwork(diagonal_centres(10, -1, 1), 4.0,
+                                                                         compiled=False)
+    S = rng.random(10)
+    fast.S[:] = S
+    ref.S[:] = S
+    for _ in range(200):
+        s = list(rng.normal(size=3))
+        fast.adapt3(s, 3.0, 0.2, 1e-3)
+        ref.adapt3(s, 3.0, 0.2, 1e-3)
+    assert np.array_equal(fast.W, ref.W)
+
+
+def _run(compiled: bool, name: str, cfg_name: str, monkeypatch: pytest.MonkeyPatch) -> np.ndarray:
+    cfg = load_config(ROOT / "config" / cfg_name)
+    with monkeypatch.context() as mp:
+        if not compiled:
+            mp.setattr(kernels, "c", None)
+        ctrl = make_controller(name, cfg)
+    assert (ctrl.net._core is not None) == compiled and (ctrl.diff._levant3 is not None) == compiled
+    # a closed loop on the nominal model (explicit Euler at Ts): ẋ2 = F(x2) + G(θ) τ, the controller's own model
+    model = ctrl.model
+    x1, x2 = list(cfg.initial.x1), list(cfg.initial.x2)
+    out = np.empty((2000, len(ctrl.signals)))
+    Ts = cfg.sim.Ts
+    for k in range(out.shape[0]):
+        tau = ctrl.step(k * Ts, x1, x2)
+        a = model.accel(x1[2], x2[0], x2[1], x2[2], float(tau[0]), float(tau[1]), float(tau[2]))
+        for i in range(3):
+            x1[i] += Ts * x2[i]
+            x2[i] += Ts * float(a[i])
+        out[k] = ctrl.signals
+    assert not ctrl.breach
+    return out
+
+
+@needs_kernels
+@pytest.mark.parametrize("cfg_name", ["paper.yaml", "default.yaml"])
+def test_a_closed_loop_with_the_kernels_is_the_python_one(cfg_name: str, monkeypatch: pytest.MonkeyPatch) -> None:
+    fast = _run(True, "blf-dsc", cfg_name, monkeypatch)
+    ref = _run(False, "blf-dsc", cfg_name, monkeypatch)
+    scale = np.maximum(np.abs(ref).max(axis=0), 1e-12)
+    rel = (np.abs(fast - ref).max(axis=0) / scale).max()
+    print(f"{cfg_name}: largest difference over 2000 steps, relative to each signal's range: {rel:.2e}")
+    assert rel < 1e-10
+    assert math.isfinite(rel)
+
+
+@needs_kernels
+@pytest.mark.parametrize("mode", ["odrive", "angle-only", "dji-wrapped", "realtime-sigma"])
+@pytest.mark.parametrize("seed", [3, 4])
+def test_kalman_kernel_is_the_python_bit_for_bit(mode: str, seed: int) -> None:
+    # the frame sequences of the filterpy test: irregular dt, repeated readings, per-wheel dropouts in bursts
+    from firmware_py.estimator import WheelStateEstimator
+    from tests.test_estimator_inplace import MODES, PAPER, frame_sequence
+
+    opts, use_speed = MODES[mode]
+    fast, ref = WheelStateEstimator(PAPER, **opts), WheelStateEstimator(PAPER, compiled=False, **opts)
+    assert fast._kf3 is not None and ref._kf3 is None
+    rng = random.Random(seed)
+    random_frames = frame_sequence(seed, 3000, fast.angle_period)
+    a0, w0, tau0 = random_frames[0][1], random_frames[0][2], random_frames[0][3]
+    # first every wheel fresh: 1500 updates of exactly 1 ms (the steady-state shortcut engages), 1500 with ±3 %
+    # jitter (one shared covariance, F, B, Q rebuilt now and then); then the random frames with their dropouts
+    steady = [(1e-3, [a + 0.002 * j for a in a0], w0, tau0, [True] * 3) for j in range(1, 1501)]
+    jitter = [(1e-3 * (1 + rng.uniform(-0.03, 0.03)), [a + 0.003 + 0.002 * j for a in a0], w0, tau0, [True] * 3)
+              for j in range(1500)]
+    frames = [random_frames[0], *steady, *jitter, *random_frames[1:]]
+    fast.start(frames[0][1], [0.0] * 3, frames[0][2] if use_speed else None)
+    ref.start(frames[0][1], [0.0] * 3, frames[0][2] if use_speed else None)
+    for k, (dt, angle, speed, tau, fresh) in enumerate(frames[1:]):
+        if k % 7 == 0:  # numpy inputs now and then (omr replay passes arrays): read element by element
+            angle, speed = np.array(angle), np.array(speed)
+        fast.update(dt, angle, speed if use_speed else None, tau, fresh)
+        ref.update(dt, angle, speed if use_speed else None, tau, fresh)
+        assert (fast.angle_l, fast.omega_l, fast.angle_meas_l, fast._prior0, fast._prior1) == \
+            (ref.angle_l, ref.omega_l, ref.angle_meas_l, ref._prior0, ref._prior1), k
+        assert np.array_equal(fast.P, ref.P), k
+    assert (fast.shared_updates, fast.steady_updates) == (ref.shared_updates, ref.steady_updates)
+    assert fast.shared_updates > 100 and fast.steady_updates > 100  # both branches of the kernel did run
