@@ -154,6 +154,54 @@ static int RBFCore_init(RBFCore *self, PyObject *args, PyObject *kwds)
     return 0;
 }
 
+static void rbf_basis_raw(RBFCore *self, const double *z)
+{
+    Py_ssize_t dim = self->dim, N = self->N;
+    const double *mu = (const double *)self->centres.buf;
+    double *S = (double *)self->S.buf;
+    double kq = self->neg_inv_eta2;
+    for (Py_ssize_t j = 0; j < N; j++) {
+        const double *m = mu + j * dim;
+        double d = m[0] - z[0];
+        double q = d * d;
+        for (Py_ssize_t k = 1; k < dim; k++) {
+            d = m[k] - z[k];
+            q = q + d * d; /* sum_k (mu_jk - Z_k)^2 */
+        }
+        S[j] = exp(q * kq); /* eq. 17 */
+    }
+}
+
+static void rbf_output_raw(RBFCore *self)
+{
+    const double *W = (const double *)self->W.buf, *S = (const double *)self->S.buf;
+    double *F = (double *)self->F.buf;
+    Py_ssize_t N = self->N;
+    for (Py_ssize_t i = 0; i < self->n_out; i++) {
+        const double *w = W + i * N;
+        double acc = 0.0;
+        for (Py_ssize_t j = 0; j < N; j++) {
+            acc += w[j] * S[j]; /* eq. 18 */
+        }
+        F[i] = acc;
+    }
+}
+
+static void rbf_adapt_raw(RBFCore *self, double gain, const double *s, const double *keep)
+{
+    double *W = (double *)self->W.buf;
+    const double *S = (const double *)self->S.buf;
+    Py_ssize_t N = self->N;
+    for (Py_ssize_t i = 0; i < self->n_out; i++) {
+        double *w = W + i * N;
+        for (Py_ssize_t j = 0; j < N; j++) {
+            double dW = s[i] * S[j]; /* s_i S_j */
+            dW = dW * gain;          /* dt Gamma s_i S_j */
+            w[j] = w[j] * keep[i] + dW; /* eq. 29 */
+        }
+    }
+}
+
 /* basis(Z): S_j = exp(-||Z - mu_j||^2 / eta^2) (eq. 17), the squares summed in the Python's order */
 static PyObject *RBFCore_basis(RBFCore *self, PyObject *const *args, Py_ssize_t nargs)
 {
@@ -175,19 +223,8 @@ static PyObject *RBFCore_basis(RBFCore *self, PyObject *const *args, Py_ssize_t 
     if (PyErr_Occurred()) {
         return NULL;
     }
-    const double *mu = (const double *)self->centres.buf;
-    double *S = (double *)self->S.buf;
-    double kq = self->neg_inv_eta2;
-    for (Py_ssize_t j = 0; j < N; j++) {
-        const double *m = mu + j * dim;
-        double d = m[0] - z[0];
-        double q = d * d;
-        for (Py_ssize_t k = 1; k < dim; k++) {
-            d = m[k] - z[k];
-            q = q + d * d; /* sum_k (mu_jk - Z_k)^2 */
-        }
-        S[j] = exp(q * kq);
-    }
+    (void)N;
+    rbf_basis_raw(self, z);
     Py_RETURN_NONE;
 }
 
@@ -199,17 +236,7 @@ static PyObject *RBFCore_output(RBFCore *self, PyObject *const *args, Py_ssize_t
         PyErr_SetString(PyExc_TypeError, "output()");
         return NULL;
     }
-    const double *W = (const double *)self->W.buf, *S = (const double *)self->S.buf;
-    double *F = (double *)self->F.buf;
-    Py_ssize_t N = self->N;
-    for (Py_ssize_t i = 0; i < self->n_out; i++) {
-        const double *w = W + i * N;
-        double acc = 0.0;
-        for (Py_ssize_t j = 0; j < N; j++) {
-            acc += w[j] * S[j];
-        }
-        F[i] = acc;
-    }
+    rbf_output_raw(self);
     Py_RETURN_NONE;
 }
 
@@ -231,16 +258,8 @@ static PyObject *RBFCore_adapt(RBFCore *self, PyObject *const *args, Py_ssize_t 
     if (PyErr_Occurred()) {
         return NULL;
     }
-    double *W = (double *)self->W.buf;
-    const double *S = (const double *)self->S.buf;
-    for (Py_ssize_t i = 0; i < n; i++) {
-        double *w = W + i * N;
-        for (Py_ssize_t j = 0; j < N; j++) {
-            double dW = s[i] * S[j]; /* s_i S_j */
-            dW = dW * gain;          /* dt Gamma s_i S_j */
-            w[j] = w[j] * keep[i] + dW;
-        }
-    }
+    (void)N;
+    rbf_adapt_raw(self, gain, s, keep);
     Py_RETURN_NONE;
 }
 
@@ -575,6 +594,301 @@ done:
     return result;
 }
 
+/* ------------------------------------------------------------------------------------------------------------
+ * The DSC step (firmware_py/controllers/dsc.py, DSCController.step): eq. 11, 19, 16-18, 26 / 47, 7-8, 29, 23, in
+ * the paper's derivation order, the same expressions in the same order as the Python (which stays the reference)
+ * ---------------------------------------------------------------------------------------------------------- */
+
+/* the parameter tuple's layout (firmware_py/controllers/dsc.py, DSCController._core_params) */
+enum {
+    P_BARRIER, P_SATURATING, P_DEAD_ZONE, P_HAS_RHO_MAX, P_RHO_MAX,
+    P_K1, P_K2 = P_K1 + 3, P_K3 = P_K2 + 3, P_KB1SQ = P_K3 + 3, P_KB2SQ = P_KB1SQ + 3, P_DELTA = P_KB2SQ + 3,
+    P_LO = P_DELTA + 3, P_HI = P_LO + 3,
+    P_HALF_S = P_HI + 3, P_EPS, P_GAMMA, P_SIGMA, P_GAMMA_RHO, P_SIGMA_RHO, P_K_LAMBDA,
+    P_GI_XY, P_GI_W, P_B1, P_B2, P_CA1, P_SA1, P_CA2, P_SA2, P_TS, P_LAMBDA1, P_LAMBDA2, P_SUBSTEPS,
+    P_COUNT
+};
+
+/* offsets in the controller's signals (firmware_py/controllers/base.py, SIGNALS) */
+enum { O_X1D = 0, O_X1D_DOT = 3, O_Z1 = 6, O_Z2 = 9, O_ALPHA = 12, O_ZETA2 = 15, O_S = 18, O_F_HAT = 21, O_LAM = 24,
+       O_V = 27, O_TAU = 30, O_RHO = 33, O_COUNT = 34 };
+
+typedef struct {
+    PyObject_HEAD
+    RBFCore *net;
+    Py_buffer sig;
+    PyObject *zeta1, *zeta2, *lam; /* the differentiator's and the auxiliary system's lists, advanced in place */
+    double p[P_COUNT];
+} DSCCore;
+
+static void DSCCore_dealloc(DSCCore *self)
+{
+    if (self->sig.obj) PyBuffer_Release(&self->sig);
+    Py_XDECREF(self->net);
+    Py_XDECREF(self->zeta1);
+    Py_XDECREF(self->zeta2);
+    Py_XDECREF(self->lam);
+    Py_TYPE(self)->tp_free((PyObject *)self);
+}
+
+static int list3(PyObject *o, const char *what)
+{
+    if (!PyList_CheckExact(o) || PyList_GET_SIZE(o) != 3) {
+        PyErr_Format(PyExc_TypeError, "DSCCore: %s must be a list of 3 floats", what);
+        return -1;
+    }
+    return 0;
+}
+
+/* DSCCore(net_core, signals, params, zeta1, zeta2, lam) */
+static int DSCCore_init(DSCCore *self, PyObject *args, PyObject *kwds)
+{
+    (void)kwds;
+    PyObject *net, *sig, *params, *z1, *z2, *lam;
+    if (!PyArg_ParseTuple(args, "O!OO!OOO", &RBFCoreType, &net, &sig, &PyTuple_Type, &params, &z1, &z2, &lam)) {
+        return -1;
+    }
+    if (PyTuple_GET_SIZE(params) != P_COUNT) {
+        PyErr_Format(PyExc_ValueError, "DSCCore: %d parameters expected, got %zd", P_COUNT, PyTuple_GET_SIZE(params));
+        return -1;
+    }
+    for (int i = 0; i < P_COUNT; i++) {
+        self->p[i] = PyFloat_AsDouble(PyTuple_GET_ITEM(params, i));
+    }
+    if (PyErr_Occurred() || list3(z1, "zeta1") || list3(z2, "zeta2") || list3(lam, "lam")) {
+        return -1;
+    }
+    if (((RBFCore *)net)->n_out != 3 || ((RBFCore *)net)->dim != 3) {
+        PyErr_SetString(PyExc_ValueError, "DSCCore: the network must have 3 inputs and 3 outputs");
+        return -1;
+    }
+    if (get_f64(sig, &self->sig, 1, "signals") < 0) {
+        return -1;
+    }
+    if (self->sig.shape[0] != O_COUNT) {
+        PyErr_Format(PyExc_ValueError, "DSCCore: signals must have %d elements", O_COUNT);
+        return -1;
+    }
+    Py_INCREF(net); self->net = (RBFCore *)net;
+    Py_INCREF(z1); self->zeta1 = z1;
+    Py_INCREF(z2); self->zeta2 = z2;
+    Py_INCREF(lam); self->lam = lam;
+    return 0;
+}
+
+/* the signals of a step that ends here (the Python's _log): x1d, x1d_dot, zeta2, lam, rho; z1, z2, alpha, F_hat,
+ * s and v are already in place */
+static int dsc_log(DSCCore *self, double *sig, const double *xd, const double *vd, double rho)
+{
+    for (int i = 0; i < 3; i++) {
+        sig[O_X1D + i] = xd[i];
+        sig[O_X1D_DOT + i] = vd[i];
+        sig[O_ZETA2 + i] = item_d(self->zeta2, i);
+        sig[O_LAM + i] = item_d(self->lam, i);
+    }
+    sig[O_RHO] = rho;
+    return PyErr_Occurred() ? -1 : 0;
+}
+
+/* sat(v) for wheel i (eq. 7; Saturation.clip: NaN -> 0) */
+static double clip(const double *p, int i, double v)
+{
+    double lo = p[P_LO + i], hi = p[P_HI + i];
+    if (v > hi) return hi;
+    if (v < lo) return lo;
+    if (v != v) return 0.0;
+    return v;
+}
+
+/* step(x1, x2, xd, vd, dt, rho, first) -> 0 (tau, signals written; the new rho in signals[rho_hat]),
+ * 1 + i (a barrier reached on axis i: |z1| >= kb1 or |z2| >= kb2, or NaN), 4 (theta not finite),
+ * 5 (v not finite); on 1..5 the signals are those the Python logs and nothing else changed but zeta's reset */
+static PyObject *DSCCore_step(DSCCore *self, PyObject *const *args, Py_ssize_t nargs)
+{
+    if (nargs != 7) {
+        PyErr_SetString(PyExc_TypeError, "step(x1, x2, xd, vd, dt, rho, first)");
+        return NULL;
+    }
+    const double *p = self->p;
+    double *sig = (double *)self->sig.buf;
+    double q[3], qd[3], xd[3], vd[3];
+    for (int i = 0; i < 3; i++) {
+        q[i] = seq_item(args[0], i);
+        qd[i] = seq_item(args[1], i);
+        xd[i] = seq_item(args[2], i);
+        vd[i] = seq_item(args[3], i);
+    }
+    int has_dt = args[4] != Py_None;
+    double dt = has_dt ? PyFloat_AsDouble(args[4]) : 0.0;
+    double rho = PyFloat_AsDouble(args[5]);
+    int first = PyObject_IsTrue(args[6]);
+    if (PyErr_Occurred() || first < 0) {
+        return NULL;
+    }
+    int barrier = p[P_BARRIER] != 0.0, saturating = p[P_SATURATING] != 0.0;
+    double s[3], psi[3];
+    for (int i = 0; i < 3; i++) {
+        /* Step 1 */
+        double e1 = q[i] - xd[i];              /* z1 = x1 - x1d */
+        double a = vd[i] - p[P_K1 + i] * e1;   /* eq. 11: alpha = x1d' - K1 z1 */
+        /* Step 2 */
+        double e2 = qd[i] - a;                 /* z2 = x2 - alpha */
+        sig[O_Z1 + i] = e1;
+        sig[O_ALPHA + i] = a;
+        sig[O_Z2 + i] = e2;
+        if (barrier) {
+            double d1 = p[P_KB1SQ + i] - e1 * e1;
+            double d2 = p[P_KB2SQ + i] - e2 * e2;
+            if (!(d1 > 0.0 && d2 > 0.0)) { /* |z| >= kb (or NaN): constraint breach */
+                if (dsc_log(self, sig, xd, vd, rho) < 0) return NULL;
+                return PyLong_FromLong(1 + i);
+            }
+            s[i] = e2 / d2;          /* s_i = z2 / (kb2^2 - z2^2) */
+            psi[i] = d2 * e1 / d1;   /* Psi_i = (kb2^2 - z2^2) z1 / (kb1^2 - z1^2) */
+        } else {
+            s[i] = e2;   /* eq. 47: s -> z2 */
+            psi[i] = e1; /* eq. 47: Psi -> z1 */
+        }
+    }
+    if (first) { /* zeta1(0) = alpha(0), zeta2(0) = 0 */
+        double al[3] = {sig[O_ALPHA], sig[O_ALPHA + 1], sig[O_ALPHA + 2]}, zero[3] = {0.0, 0.0, 0.0};
+        if (write3(self->zeta1, al) < 0 || write3(self->zeta2, zero) < 0) return NULL;
+    }
+    double zeta2[3], lam[3];
+    for (int i = 0; i < 3; i++) {
+        zeta2[i] = item_d(self->zeta2, i); /* zeta2 ~ alpha' (eq. 19) */
+        lam[i] = item_d(self->lam, i);
+    }
+    /* RBF network (eq. 16-18), Z = x2 */
+    RBFCore *net = self->net;
+    rbf_basis_raw(net, qd);
+    rbf_output_raw(net);
+    const double *Fh = (const double *)net->F.buf;
+    /* Control law */
+    double eps = p[P_EPS], hs = p[P_HALF_S], u[3], st = 0.0;
+    for (int i = 0; i < 3; i++) {
+        double si = s[i];
+        double th = tanh(si / eps);
+        st += si * th;
+        /* eq. 26: u = zeta2 - k2 z2 - 1/2 s - Psi - W^T S - rho tanh(s/eps) + k3 lam   (eq. 47: hs = k3 = 0, s = z2) */
+        u[i] = zeta2[i] - p[P_K2 + i] * sig[O_Z2 + i] - hs * si - psi[i] - Fh[i] - rho * th + p[P_K3 + i] * lam[i];
+        sig[O_F_HAT + i] = Fh[i];
+    }
+    double theta = q[2];
+    if (!(theta - theta == 0.0)) { /* theta NaN/Inf: G^-1(theta) is undefined */
+        if (dsc_log(self, sig, xd, vd, rho) < 0) return NULL;
+        return PyLong_FromLong(4);
+    }
+    /* v = G^-1(theta) u (firmware_py/model.py, ReducedModel.g_inv_apply) */
+    double sn = sin(theta), cs = cos(theta);
+    double gx = p[P_GI_XY], c = p[P_GI_W] * u[2];
+    double s1 = sn * p[P_CA1] + cs * p[P_SA1], c1 = cs * p[P_CA1] - sn * p[P_SA1];
+    double s2 = sn * p[P_CA2] + cs * p[P_SA2], c2 = cs * p[P_CA2] - sn * p[P_SA2];
+    double v[3] = {gx * (-sn * u[0] + cs * u[1]) + c, gx * (-s1 * u[0] + c1 * u[1]) + c,
+                   gx * (-s2 * u[0] + c2 * u[1]) + c};
+    if (!(v[0] - v[0] == 0.0 && v[1] - v[1] == 0.0 && v[2] - v[2] == 0.0)) { /* NaN or +-Inf */
+        if (dsc_log(self, sig, xd, vd, rho) < 0) return NULL;
+        return PyLong_FromLong(5);
+    }
+    double tau[3];
+    for (int i = 0; i < 3; i++) {
+        tau[i] = saturating ? clip(p, i, v[i]) : v[i]; /* eq. 7-8: tau = sat(v) */
+        sig[O_TAU + i] = tau[i];
+        sig[O_V + i] = v[i];
+        sig[O_S + i] = s[i];
+    }
+    /* Adaptive laws (eq. 29), explicit Euler */
+    double Ts = has_dt ? dt : p[P_TS];
+    double G = p[P_GAMMA], keep = 1.0 - Ts * G * p[P_SIGMA];
+    if (p[P_DEAD_ZONE] != 0.0) {
+        /* a dead zone on s (CONTROL.md section 7, not in the paper): W_i frozen in the band, rho driven by
+         * s - delta sat(s/delta) */
+        double sw[3], lk[3];
+        st = 0.0;
+        for (int i = 0; i < 3; i++) {
+            double si = s[i], di = p[P_DELTA + i], sd;
+            if (si > di) {
+                sd = si - di;
+            } else if (si < -di) {
+                sd = si + di;
+            } else {
+                sw[i] = 0.0;
+                lk[i] = 1.0;
+                continue;
+            }
+            st += sd * tanh(sd / eps);
+            sw[i] = si;
+            lk[i] = keep;
+        }
+        rbf_adapt_raw(net, Ts * G, sw, lk);
+    } else {
+        double lk[3] = {keep, keep, keep};
+        rbf_adapt_raw(net, Ts * G, s, lk); /* dW_i/dt = Gamma (S s_i - sigma W_i) */
+    }
+    rho = rho + Ts * p[P_GAMMA_RHO] * (st - p[P_SIGMA_RHO] * rho); /* d rho/dt = gamma_rho (sum s tanh(s/eps) - sigma_rho rho) */
+    if (p[P_HAS_RHO_MAX] != 0.0) { /* projection of rho onto [0, rho_max] (CONTROL.md section 7; not in the paper) */
+        double rmax = p[P_RHO_MAX];
+        rho = rho < 0.0 ? 0.0 : (rho > rmax ? rmax : rho);
+    }
+    /* Auxiliary system (eq. 23), Delta tau = tau - v: lam' = -K_lambda lam + G(theta) Delta tau */
+    if (saturating) {
+        double d0 = tau[0] - v[0], d1 = tau[1] - v[1], d2 = tau[2] - v[2], b1 = p[P_B1], K = p[P_K_LAMBDA];
+        double g[3] = {-b1 * (sn * d0 + s1 * d1 + s2 * d2), b1 * (cs * d0 + c1 * d1 + c2 * d2),
+                       p[P_B2] * (d0 + d1 + d2)}; /* G(theta) Delta tau (eq. 6) */
+        for (int i = 0; i < 3; i++) {
+            lam[i] += Ts * (-K * lam[i] + g[i]);
+        }
+        if (write3(self->lam, lam) < 0) return NULL;
+    }
+    /* Dynamic surface: advance the differentiator with this period's alpha (eq. 19); a longer period keeps the
+     * sub-step length (up to 4x the sub-steps, then longer sub-steps): DSCController._diff_substeps */
+    long m = (long)p[P_SUBSTEPS];
+    if (has_dt) {
+        double r = Ts / p[P_TS];
+        if (r > 1.5) m *= (r <= 2.5 ? 2 : (r <= 3.5 ? 3 : 4));
+    }
+    double h = Ts / (double)m, hl1 = h * p[P_LAMBDA1], hl2 = h * p[P_LAMBDA2];
+    double z1v[3], a[3] = {sig[O_ALPHA], sig[O_ALPHA + 1], sig[O_ALPHA + 2]};
+    for (int i = 0; i < 3; i++) {
+        z1v[i] = item_d(self->zeta1, i);
+    }
+    for (long j = 0; j < m; j++) {
+        for (int i = 0; i < 3; i++) {
+            double e = z1v[i] - a[i]; /* eq. 19 */
+            if (e > 0.0) {
+                z1v[i] += h * zeta2[i] - hl1 * sqrt(e);
+                zeta2[i] -= hl2;
+            } else if (e < 0.0) {
+                z1v[i] += h * zeta2[i] + hl1 * sqrt(-e);
+                zeta2[i] += hl2;
+            } else {
+                z1v[i] += h * zeta2[i];
+            }
+        }
+    }
+    if (write3(self->zeta1, z1v) < 0 || write3(self->zeta2, zeta2) < 0) return NULL;
+    if (dsc_log(self, sig, xd, vd, rho) < 0) return NULL;
+    return PyLong_FromLong(0);
+}
+
+static PyMethodDef DSCCore_methods[] = {
+    {"step", (PyCFunction)(void (*)(void))DSCCore_step, METH_FASTCALL,
+     "step(x1, x2, xd, vd, dt, rho, first) -> 0, or the breach: 1 + axis (barrier), 4 (theta), 5 (v)."},
+    {NULL, NULL, 0, NULL},
+};
+
+static PyTypeObject DSCCoreType = {
+    PyVarObject_HEAD_INIT(NULL, 0)
+    .tp_name = "firmware_py._kernels.DSCCore",
+    .tp_basicsize = sizeof(DSCCore),
+    .tp_flags = Py_TPFLAGS_DEFAULT,
+    .tp_doc = "DSCController.step's arithmetic: DSCCore(net_core, signals, params, zeta1, zeta2, lam).",
+    .tp_new = PyType_GenericNew,
+    .tp_init = (initproc)DSCCore_init,
+    .tp_dealloc = (destructor)DSCCore_dealloc,
+    .tp_methods = DSCCore_methods,
+};
+
 /* ------------------------------------------------------------------------------------------------------------ */
 
 static PyMethodDef module_methods[] = {
@@ -592,7 +906,7 @@ static struct PyModuleDef kernels_module = {
 
 PyMODINIT_FUNC PyInit__kernels(void)
 {
-    if (intern_names() < 0 || PyType_Ready(&RBFCoreType) < 0) {
+    if (intern_names() < 0 || PyType_Ready(&RBFCoreType) < 0 || PyType_Ready(&DSCCoreType) < 0) {
         return NULL;
     }
     PyObject *m = PyModule_Create(&kernels_module);
@@ -602,6 +916,12 @@ PyMODINIT_FUNC PyInit__kernels(void)
     Py_INCREF(&RBFCoreType);
     if (PyModule_AddObject(m, "RBFCore", (PyObject *)&RBFCoreType) < 0) {
         Py_DECREF(&RBFCoreType);
+        Py_DECREF(m);
+        return NULL;
+    }
+    Py_INCREF(&DSCCoreType);
+    if (PyModule_AddObject(m, "DSCCore", (PyObject *)&DSCCoreType) < 0) {
+        Py_DECREF(&DSCCoreType);
         Py_DECREF(m);
         return NULL;
     }

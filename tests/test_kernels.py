@@ -1,8 +1,9 @@
 """The compiled kernels (firmware_py/_kernels.c) against the pure-Python blocks they stand in for.
 
 The differentiator's kernel is the same operations in the same order: the same bits. The RBF network's is within
-1e-12 of numpy's (exp from the C library, and the dot product summed in its own order: an ulp apart). A closed
-loop run with and without them ends within 1e-10 of each logged signal's range (measured: 4e-14).
+1e-12 of numpy's (exp from the C library, and the dot product summed in its own order: an ulp apart). The
+whole DSC step (``DSCCore``) against DSCController.step's Python: closed loops, random gains on measured signals,
+skipped periods and every breach, within 1e-10 of each logged signal's range.
 
 Where the kernels were not built (no C compiler at install), these tests skip — unless OMR_REQUIRE_KERNELS=1
 (``.ci/run`` sets it), where a missing build is a failure.
@@ -123,39 +124,118 @@ def test_rbf_adapt_kernel_is_the_numpy_arithmetic_exactly() -> None:
     assert np.array_equal(fast.W, ref.W)
 
 
-def _run(compiled: bool, name: str, cfg_name: str, monkeypatch: pytest.MonkeyPatch) -> np.ndarray:
-    cfg = load_config(ROOT / "config" / cfg_name)
+def _pair(name: str, cfg, monkeypatch: pytest.MonkeyPatch):
+    """The controller ``name`` with the compiled step, and the same on the pure-Python blocks (the reference)."""
+    fast = make_controller(name, cfg)
     with monkeypatch.context() as mp:
-        if not compiled:
-            mp.setattr(kernels, "c", None)
-        ctrl = make_controller(name, cfg)
-    assert (ctrl.net._core is not None) == compiled and (ctrl.diff._levant3 is not None) == compiled
-    # a closed loop on the nominal model (explicit Euler at Ts): ẋ2 = F(x2) + G(θ) τ, the controller's own model
-    model = ctrl.model
-    x1, x2 = list(cfg.initial.x1), list(cfg.initial.x2)
-    out = np.empty((2000, len(ctrl.signals)))
-    Ts = cfg.sim.Ts
-    for k in range(out.shape[0]):
-        tau = ctrl.step(k * Ts, x1, x2)
-        a = model.accel(x1[2], x2[0], x2[1], x2[2], float(tau[0]), float(tau[1]), float(tau[2]))
-        for i in range(3):
-            x1[i] += Ts * x2[i]
-            x2[i] += Ts * float(a[i])
-        out[k] = ctrl.signals
-    assert not ctrl.breach
-    return out
+        mp.setattr(kernels, "c", None)
+        ref = make_controller(name, cfg)
+    if name != "pd":
+        assert fast._core is not None and ref._core is None and ref.net._core is None and ref.diff._levant3 is None
+    return fast, ref
+
+
+def _dt(k: int, Ts: float) -> float | None:
+    """The loop's measured period now and then longer (skipped periods), None (= Ts) otherwise."""
+    return 2.0 * Ts if k % 7 == 3 else (3.2 * Ts if k % 13 == 5 else (None if k % 2 else Ts))
+
+
+def _run(name: str, cfg_name: str, monkeypatch: pytest.MonkeyPatch) -> tuple[np.ndarray, np.ndarray]:
+    """A closed loop on the nominal model (explicit Euler at Ts), both controllers, each on its own state."""
+    cfg = load_config(ROOT / "config" / cfg_name)
+    out = []
+    for ctrl in _pair(name, cfg, monkeypatch):
+        model = ctrl.model  # ẋ2 = F(x2) + G(θ) τ, the controller's own model
+        x1, x2 = list(cfg.initial.x1), list(cfg.initial.x2)
+        sig = np.empty((2000, len(ctrl.signals)))
+        Ts = cfg.sim.Ts
+        for k in range(sig.shape[0]):
+            tau = ctrl.step(k * Ts, x1, x2, _dt(k, Ts))
+            a = model.accel(x1[2], x2[0], x2[1], x2[2], float(tau[0]), float(tau[1]), float(tau[2]))
+            for i in range(3):
+                x1[i] += Ts * x2[i]
+                x2[i] += Ts * float(a[i])
+            sig[k] = ctrl.signals
+        assert not ctrl.breach
+        out.append(sig)
+    return out[0], out[1]
+
+
+def _rel(fast: np.ndarray, ref: np.ndarray) -> float:
+    scale = np.maximum(np.abs(ref).max(axis=0), 1e-12)
+    return float((np.abs(fast - ref).max(axis=0) / scale).max())
 
 
 @needs_kernels
+@pytest.mark.parametrize("name", ["blf-dsc", "quadratic-dsc"])
 @pytest.mark.parametrize("cfg_name", ["paper.yaml", "default.yaml"])
-def test_a_closed_loop_with_the_kernels_is_the_python_one(cfg_name: str, monkeypatch: pytest.MonkeyPatch) -> None:
-    fast = _run(True, "blf-dsc", cfg_name, monkeypatch)
-    ref = _run(False, "blf-dsc", cfg_name, monkeypatch)
-    scale = np.maximum(np.abs(ref).max(axis=0), 1e-12)
-    rel = (np.abs(fast - ref).max(axis=0) / scale).max()
-    print(f"{cfg_name}: largest difference over 2000 steps, relative to each signal's range: {rel:.2e}")
-    assert rel < 1e-10
-    assert math.isfinite(rel)
+def test_a_closed_loop_with_the_kernels_is_the_python_one(name: str, cfg_name: str,
+                                                          monkeypatch: pytest.MonkeyPatch) -> None:
+    fast, ref = _run(name, cfg_name, monkeypatch)
+    rel = _rel(fast, ref)
+    print(f"{name} {cfg_name}: largest difference over 2000 steps, relative to each signal's range: {rel:.2e}")
+    assert math.isfinite(rel) and rel < 1e-10
+
+
+@needs_kernels
+def test_the_compiled_step_is_the_python_on_measured_signals_with_random_gains(
+        monkeypatch: pytest.MonkeyPatch) -> None:
+    # the gains of the batched evaluator's test (dead zone and projection on for some), fed one noisy measured
+    # trajectory: saturation, the auxiliary system, the dead zone's band and the projection all act
+    from tests.test_batch import _random_configs
+
+    base = load_config(ROOT / "config" / "paper.yaml")
+    rng = np.random.default_rng(11)
+    t = np.arange(1500) * base.sim.Ts
+    X1 = np.array(base.initial.x1) + 0.02 * np.sin(np.outer(t, [3.0, 2.0, 1.0])) + rng.normal(0, 2e-5, (1500, 3))
+    X2 = 0.06 * np.cos(np.outer(t, [3.0, 2.0, 1.0])) + rng.normal(0, 1e-3, (1500, 3))
+    worst = 0.0
+    for cfg in _random_configs(base, rng, 8):
+        fast, ref = _pair("blf-dsc", cfg, monkeypatch)
+        a, b = np.empty((len(t), 34)), np.empty((len(t), 34))
+        for k in range(len(t)):
+            x1, x2 = X1[k].tolist(), X2[k].tolist()
+            fast.step(t[k], x1, x2, _dt(k, cfg.sim.Ts))
+            ref.step(t[k], x1, x2, _dt(k, cfg.sim.Ts))
+            a[k], b[k] = fast.signals, ref.signals
+        assert fast.breach == ref.breach and fast.breach_reason == ref.breach_reason
+        assert fast.rho == pytest.approx(ref.rho, rel=1e-10, abs=1e-15)
+        worst = max(worst, _rel(a, b))
+    print(f"8 random gain sets, 1500 steps each: largest relative difference {worst:.2e}")
+    assert worst < 1e-10
+
+
+@needs_kernels
+@pytest.mark.filterwarnings("ignore:invalid value encountered:RuntimeWarning")
+@pytest.mark.parametrize("case", ["barrier z1", "barrier z2", "nan theta", "inf demand", "nan z1"])
+def test_a_breach_in_the_compiled_step_is_the_python_one(case: str, monkeypatch: pytest.MonkeyPatch) -> None:
+    cfg = load_config(ROOT / "config" / "paper.yaml")
+    # eq. 47 has no barrier: a NaN θ and an infinite velocity reach G⁻¹(θ) and v there
+    name = "quadratic-dsc" if case in ("nan theta", "inf demand") else "blf-dsc"
+    fast, ref = _pair(name, cfg, monkeypatch)
+    x1, x2 = list(cfg.initial.x1), list(cfg.initial.x2)
+    for c in (fast, ref):
+        for k in range(5):
+            c.step(k * 1e-3, x1, x2)
+    xd, vd = fast.ref.evaluate(5e-3)
+    bad1, bad2 = list(x1), list(x2)
+    if case == "barrier z1":
+        bad1[1] = xd[1] + 1.01 * cfg.dsc.kb1[1]
+    elif case == "barrier z2":
+        bad2[2] = vd[2] + 1.5 * cfg.dsc.kb2[2]
+    elif case == "nan theta":
+        bad1[2] = math.nan
+    elif case == "inf demand":
+        bad2[0] = math.inf
+    else:
+        bad1[0] = math.nan
+    ta, tb = fast.step(5e-3, bad1, bad2), ref.step(5e-3, bad1, bad2)
+    assert fast.breach != 0 and (fast.breach, fast.breach_reason) == (ref.breach, ref.breach_reason)
+    assert fast.breach_reason.startswith({"nan theta": "non-finite state", "inf demand": "non-finite torque"}.get(
+        case, "barrier reached on axis"))
+    assert ta.tolist() == tb.tolist() == [0.0, 0.0, 0.0]
+    np.testing.assert_allclose(fast.signals, ref.signals, rtol=1e-12, atol=1e-15)
+    assert fast.step(6e-3, x1, x2).tolist() == [0.0, 0.0, 0.0]  # latched
 
 
 @needs_kernels

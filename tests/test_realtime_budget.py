@@ -64,7 +64,7 @@ def test_skipped_period_is_a_longer_step_for_every_integrator() -> None:
     c = make_controller("blf-dsc", cfg)
     for k in range(50):
         c.step(k * TS, x1, x2, TS)
-    alpha = list(a._alpha)
+    alpha = a.alpha.tolist()  # this step's α (the logged signal)
     c.diff.zeta1[:], c.diff.zeta2[:] = z10, z20
     c.diff.update(alpha, TS)
     c.diff.update(alpha, TS)

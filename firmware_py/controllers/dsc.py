@@ -17,13 +17,14 @@ from typing import ClassVar
 
 import numpy as np
 
-from firmware_py import breach
+from firmware_py import breach, kernels
 from firmware_py.blocks.antiwindup import AuxiliarySystem
 from firmware_py.blocks.differentiator import LevantDifferentiator
 from firmware_py.blocks.rbf import RBFNetwork, diagonal_centres
 from firmware_py.blocks.saturation import Saturation
 from firmware_py.config import Config
 from firmware_py.controllers.base import SIGNALS, Controller
+from firmware_py.model import _CA1, _CA2, _SA1, _SA2
 from firmware_py.noise import dead_zone_width
 
 _O = {k: v[0] for k, v in SIGNALS.items()}
@@ -35,7 +36,7 @@ class DSCController(Controller):
     #: barrier Lyapunov functions (s, Ψ of CONTROL.md §3) or quadratic (s → z2, Ψ → z1)
     barrier: ClassVar[bool] = True
 
-    def __init__(self, cfg: Config) -> None:
+    def __init__(self, cfg: Config, compiled: bool = True) -> None:
         super().__init__(cfg)
         d = cfg.dsc
         self.k1, self.k2 = d.k1, d.k2
@@ -74,6 +75,25 @@ class DSCController(Controller):
         self._leak = [1.0] * 3  # dead zone: per channel 1 − Ts Γ σ where |s_i| > δ_i, else 1 (frozen)
         self.rho = self.rho0
         self._first = True
+        #: the step's arithmetic in the compiled kernel (firmware_py/kernels.py), when built and ``compiled``:
+        #: the expressions of :meth:`step` below in the same order on the same state (the differentiator's and
+        #: the auxiliary system's lists, the network's arrays, ``signals``); tests/test_kernels.py holds it to
+        #: the Python. None: the Python runs.
+        self._core = (kernels.c.DSCCore(self.net._core, self.signals, self._core_params(), self.diff.zeta1,
+                                        self.diff.zeta2, self.aux.lam)
+                      if compiled and kernels.c is not None and self.net._core is not None else None)
+
+    def _core_params(self) -> tuple[float, ...]:
+        """The parameters of the compiled step, in the order of ``_kernels.c`` (enum P_*), as floats."""
+        m = self.model
+        return tuple(float(v) for v in (
+            self.barrier, self.saturating, self.dead_zone, self.rho_max is not None,
+            0.0 if self.rho_max is None else self.rho_max,
+            *self.k1, *self.k2, *self.k3, *self.kb1sq, *self.kb2sq, *self.delta, *self.sat.lo, *self.sat.hi,
+            self.half_s, self.eps, self.Gamma, self.sigma, self.gamma_rho, self.sigma_rho, self.aux.K_lambda,
+            m._gi_xy, m._gi_w, m.b1, m.b2, _CA1, _SA1, _CA2, _SA2, self.Ts,
+            self.diff.lambda1, self.diff.lambda2, self.diff.substeps,
+        ))
 
     def reset(self) -> None:
         super().reset()
@@ -94,6 +114,14 @@ class DSCController(Controller):
         if self.breach:
             return self.tau
         xd, vd = self.ref.evaluate(t)
+        core = self._core
+        if core is not None:  # the same step, in C
+            code = core.step(x1, x2, xd, vd, dt, self.rho, self._first)
+            if code == 0:
+                self._first = False
+                self.rho = self.signals.item(_O["rho_hat"])
+                return self.tau
+            return self._core_breach(code)
         q, qd = self._q, self._qd
         q[0], q[1], q[2] = x1[0], x1[1], x1[2]
         qd[0], qd[1], qd[2] = x2[0], x2[1], x2[2]
@@ -184,6 +212,17 @@ class DSCController(Controller):
             self.diff.update(alpha, Ts, self._diff_substeps(Ts))
         self._log(xd, vd)
         return tau
+
+    def _core_breach(self, code: int) -> np.ndarray:
+        """The safe state after the compiled step reported a breach (its codes: see ``DSCCore.step``)."""
+        if code >= 4:
+            self._first = False  # (the differentiator was reset before the check, as in the Python)
+            if code == 4:
+                return self._safe(breach.NON_FINITE_STATE, "non-finite state")
+            return self._safe(breach.NON_FINITE_DEMAND, "non-finite torque demand")
+        i = code - 1
+        e1, e2 = self.signals.item(_O["z1"] + i), self.signals.item(_O["z2"] + i)
+        return self._safe(breach.BARRIER, f"barrier reached on axis {i}: |z1| = {abs(e1):.4g}, |z2| = {abs(e2):.4g}")
 
     def _diff_substeps(self, dt: float) -> int:
         """Sub-steps of the differentiator for a period dt: the configured number per Ts, at most 4× that."""
