@@ -409,44 +409,35 @@ static double py_floor(double x)
     return x - mod;
 }
 
-/* kf3_shared(est, predict, fresh, wheel_angle, wheel_speed, u0, u1, u2): WheelStateEstimator._update_shared */
-static PyObject *kf3_shared(PyObject *self, PyObject *const *args, Py_ssize_t nargs)
+/* WheelStateEstimator._update_shared(predict, fresh, wheel_angle, wheel_speed, u0, u1, u2) on est: 0, or -1 with
+ * an exception */
+static int kf3_shared_impl(PyObject *est, int predict, int fresh, PyObject *wa, PyObject *ws, double u0, double u1,
+                           double u2)
 {
-    (void)self;
-    if (nargs != 8) {
-        PyErr_SetString(PyExc_TypeError, "kf3_shared(est, predict, fresh, wheel_angle, wheel_speed, u0, u1, u2)");
-        return NULL;
-    }
-    PyObject *est = args[0], *wa = args[3], *ws = args[4];
-    int predict = PyObject_IsTrue(args[1]), fresh = PyObject_IsTrue(args[2]);
-    double u0 = PyFloat_AsDouble(args[5]), u1 = PyFloat_AsDouble(args[6]), u2 = PyFloat_AsDouble(args[7]);
-    if (predict < 0 || fresh < 0 || PyErr_Occurred()) {
-        return NULL;
-    }
     int mode = !fresh ? 0 : (ws == Py_None ? 1 : 2);
     if (mode != 0 && (!PySequence_Check(wa) || PySequence_Size(wa) != 3)) {
         PyErr_SetString(PyExc_TypeError, "kf3_shared: wheel_angle must be a sequence of 3 floats");
-        return NULL;
+        return -1;
     }
     if (mode == 2 && (!PySequence_Check(ws) || PySequence_Size(ws) != 3)) {
         PyErr_SetString(PyExc_TypeError, "kf3_shared: wheel_speed must be a sequence of 3 floats");
-        return NULL;
+        return -1;
     }
     double dt, q00, q01, q11, r0, r1, period, p00, p01, p10, p11, hn, count;
     long ss, hi, hmode;
     if (get_d(est, s_F01, &dt) || get_d(est, s_q00, &q00) || get_d(est, s_q01, &q01) || get_d(est, s_q11, &q11) ||
         get_d(est, s_r_angle, &r0) || get_d(est, s_r_speed, &r1) || get_d(est, s_angle_period, &period) ||
         get_l(est, s_ss, &ss) || get_l(est, s_hi, &hi) || get_d(est, s_hn, &hn) || get_l(est, s_hmode, &hmode)) {
-        return NULL;
+        return -1;
     }
     PyObject *hs = get_list(est, s_hs, 2);
     if (hs == NULL) {
-        return NULL;
+        return -1;
     }
     PyObject *lists[11] = {NULL};
     PyObject *names[11] = {s_x0, s_x1, s_prior0, s_prior1, s_angle_l, s_omega_l, s_angle_meas_l, s_b0, s_b1,
                            NULL, NULL};
-    PyObject *result = NULL;
+    int result = -1;
     double k00 = 0.0, k01 = 0.0, k10 = 0.0, k11 = 0.0;
     for (int j = 0; j < 9; j++) {
         if ((lists[j] = get_list(est, names[j], 3)) == NULL) {
@@ -584,8 +575,7 @@ static PyObject *kf3_shared(PyObject *self, PyObject *const *args, Py_ssize_t na
             }
         }
     }
-    result = Py_None;
-    Py_INCREF(result);
+    result = 0;
 done:
     Py_DECREF(hs);
     for (int j = 0; j < 9; j++) {
@@ -593,6 +583,245 @@ done:
     }
     return result;
 }
+
+/* kf3_shared(est, predict, fresh, wheel_angle, wheel_speed, u0, u1, u2): WheelStateEstimator._update_shared */
+static PyObject *kf3_shared(PyObject *self, PyObject *const *args, Py_ssize_t nargs)
+{
+    (void)self;
+    if (nargs != 8) {
+        PyErr_SetString(PyExc_TypeError, "kf3_shared(est, predict, fresh, wheel_angle, wheel_speed, u0, u1, u2)");
+        return NULL;
+    }
+    int predict = PyObject_IsTrue(args[1]), fresh = PyObject_IsTrue(args[2]);
+    double u0 = PyFloat_AsDouble(args[5]), u1 = PyFloat_AsDouble(args[6]), u2 = PyFloat_AsDouble(args[7]);
+    if (predict < 0 || fresh < 0 || PyErr_Occurred()) {
+        return NULL;
+    }
+    if (kf3_shared_impl(args[0], predict, fresh, args[3], args[4], u0, u1, u2) < 0) {
+        return NULL;
+    }
+    Py_RETURN_NONE;
+}
+
+/* ------------------------------------------------------------------------------------------------------------
+ * The estimator's whole update in the common case (firmware_py/estimator.py, StateEstimator.update): the wheel
+ * filters' shared update (above) and the odometry (OmniOdometry.update), the same expressions in the same order
+ * ---------------------------------------------------------------------------------------------------------- */
+
+static PyObject *s_started, *s_use_speed, *s_wheels, *s_odometry, *s_t_prev, *s_kf3, *s_shared, *s_dt,
+    *s_dt_rtol, *s_updates, *s_r, *s_L, *s_x1_l, *s_x2_l, *s_phi_prev;
+static double CA1, SA1, CA2, SA2; /* cos, sin of the wheels' body angles alpha_1, alpha_2 (set_wheel_angles) */
+static int have_angles = 0;
+
+static int intern_names2(void)
+{
+#define I(var, text) if ((var = PyUnicode_InternFromString(text)) == NULL) return -1
+    I(s_started, "_started"); I(s_use_speed, "use_speed"); I(s_wheels, "wheels"); I(s_odometry, "odometry");
+    I(s_t_prev, "_t_prev"); I(s_kf3, "_kf3"); I(s_shared, "_shared"); I(s_dt, "_dt"); I(s_dt_rtol, "dt_rtol");
+    I(s_updates, "updates"); I(s_r, "r"); I(s_L, "L"); I(s_x1_l, "x1_l"); I(s_x2_l, "x2_l");
+    I(s_phi_prev, "_phi_prev");
+#undef I
+    return 0;
+}
+
+/* set_wheel_angles(ca1, sa1, ca2, sa2): firmware_py/model.py's _CA1, _SA1, _CA2, _SA2, the same floats */
+static PyObject *set_wheel_angles(PyObject *self, PyObject *const *args, Py_ssize_t nargs)
+{
+    (void)self;
+    if (nargs != 4) {
+        PyErr_SetString(PyExc_TypeError, "set_wheel_angles(ca1, sa1, ca2, sa2)");
+        return NULL;
+    }
+    double v[4];
+    for (int i = 0; i < 4; i++) {
+        v[i] = PyFloat_AsDouble(args[i]);
+    }
+    if (PyErr_Occurred()) {
+        return NULL;
+    }
+    CA1 = v[0]; SA1 = v[1]; CA2 = v[2]; SA2 = v[3];
+    have_angles = 1;
+    Py_RETURN_NONE;
+}
+
+static int attr_true(PyObject *obj, PyObject *name)
+{
+    PyObject *v = PyObject_GetAttr(obj, name);
+    if (v == NULL) {
+        return -1;
+    }
+    int t = PyObject_IsTrue(v);
+    Py_DECREF(v);
+    return t;
+}
+
+/* OmniOdometry.update(wheel_angle, wheel_speed) with wheel_angle, wheel_speed lists of 3 floats */
+static int odo_impl(PyObject *odo, PyObject *wa, PyObject *ws, double *x1a, double *x2a)
+{
+    double r, L;
+    if (get_d(odo, s_r, &r) || get_d(odo, s_L, &L)) {
+        return -1;
+    }
+    PyObject *x1 = get_list(odo, s_x1_l, 3);
+    if (x1 == NULL) return -1;
+    PyObject *prev = get_list(odo, s_phi_prev, 3);
+    if (prev == NULL) { Py_DECREF(x1); return -1; }
+    PyObject *x2 = get_list(odo, s_x2_l, 3);
+    if (x2 == NULL) { Py_DECREF(x1); Py_DECREF(prev); return -1; }
+    int rc = -1;
+    double a0 = seq_item(wa, 0), a1 = seq_item(wa, 1), a2 = seq_item(wa, 2);
+    double d0 = a0 - item_d(prev, 0), d1 = a1 - item_d(prev, 1), d2 = a2 - item_d(prev, 2);
+    double X0 = item_d(x1, 0), X1 = item_d(x1, 1), X2 = item_d(x1, 2);
+    double w0 = seq_item(ws, 0), w1 = seq_item(ws, 1), w2 = seq_item(ws, 2);
+    if (PyErr_Occurred()) goto out;
+    {
+        double pv[3] = {a0, a1, a2};
+        if (write3(prev, pv) < 0) goto out;
+        double dtheta = r / (3.0 * L) * (d0 + d1 + d2); /* delta theta = r/(3L) sum delta phi_i */
+        double th = X2 + 0.5 * dtheta;                   /* theta_mid */
+        double st = sin(th), ct = cos(th);
+        double s1 = st * CA1 + ct * SA1, c1 = ct * CA1 - st * SA1;
+        double s2 = st * CA2 + ct * SA2, c2 = ct * CA2 - st * SA2;
+        double k = 2.0 * r / 3.0;
+        double q[3] = {X0 + k * (-st * d0 - s1 * d1 - s2 * d2), X1 + k * (ct * d0 + c1 * d1 + c2 * d2), X2 + dtheta};
+        if (write3(x1, q) < 0) goto out;
+        x1a[0] = q[0]; x1a[1] = q[1]; x1a[2] = q[2];
+        /* the velocity at the new theta: q' = r P(theta)^-1 omega_w */
+        st = sin(q[2]);
+        ct = cos(q[2]);
+        s1 = st * CA1 + ct * SA1; c1 = ct * CA1 - st * SA1;
+        s2 = st * CA2 + ct * SA2; c2 = ct * CA2 - st * SA2;
+        double v[3] = {k * (-st * w0 - s1 * w1 - s2 * w2), k * (ct * w0 + c1 * w1 + c2 * w2),
+                       r / (3.0 * L) * (w0 + w1 + w2)};
+        if (write3(x2, v) < 0) goto out;
+        x2a[0] = v[0]; x2a[1] = v[1]; x2a[2] = v[2];
+    }
+    rc = 0;
+out:
+    Py_DECREF(x1);
+    Py_DECREF(prev);
+    Py_DECREF(x2);
+    return rc;
+}
+
+typedef struct {
+    PyObject_HEAD
+    Py_buffer x1, x2; /* the odometry's x1, x2 arrays (3 floats each), bound once */
+} Est3;
+
+static void Est3_dealloc(Est3 *self)
+{
+    if (self->x1.obj) PyBuffer_Release(&self->x1);
+    if (self->x2.obj) PyBuffer_Release(&self->x2);
+    Py_TYPE(self)->tp_free((PyObject *)self);
+}
+
+/* Est3(x1, x2): the odometry's arrays */
+static int Est3_init(Est3 *self, PyObject *args, PyObject *kwds)
+{
+    (void)kwds;
+    PyObject *a, *b;
+    if (!PyArg_ParseTuple(args, "OO", &a, &b)) return -1;
+    if (get_f64(a, &self->x1, 1, "x1") < 0 || get_f64(b, &self->x2, 1, "x2") < 0) return -1;
+    if (self->x1.shape[0] != 3 || self->x2.shape[0] != 3) {
+        PyErr_SetString(PyExc_ValueError, "Est3: x1 and x2 must have 3 elements");
+        return -1;
+    }
+    return 0;
+}
+
+/* update(est, t, wheel_angle, wheel_speed, tau, fresh) -> True: StateEstimator.update done; False: the case is
+ * not the common one (not started, the wheels' covariances apart, some wheels fresh and some not, a new dt to
+ * rebuild F, B, Q for): nothing was changed, the Python must run */
+static PyObject *est3(Est3 *self, PyObject *const *args, Py_ssize_t nargs)
+{
+    if (nargs != 6) {
+        PyErr_SetString(PyExc_TypeError, "est3(est, t, wheel_angle, wheel_speed, tau, fresh)");
+        return NULL;
+    }
+    if (!have_angles) {
+        Py_RETURN_FALSE;
+    }
+    PyObject *est = args[0], *wa = args[2], *ws = args[3], *tau = args[4], *fresh = args[5];
+    double t = PyFloat_AsDouble(args[1]);
+    if (t == -1.0 && PyErr_Occurred()) return NULL;
+    int started = attr_true(est, s_started);
+    if (started <= 0) {
+        if (started < 0) return NULL;
+        Py_RETURN_FALSE;
+    }
+    int use_speed = attr_true(est, s_use_speed);
+    if (use_speed < 0) return NULL;
+    if (!use_speed) ws = Py_None;
+    PyObject *w = PyObject_GetAttr(est, s_wheels);
+    if (w == NULL) return NULL;
+    PyObject *odo = NULL, *meas = NULL, *omega = NULL, *result = NULL;
+    PyObject *k = PyObject_GetAttr(w, s_kf3);
+    if (k == NULL) { PyErr_Clear(); result = Py_False; goto done; } /* not a WheelStateEstimator */
+    int has_kernel = k != Py_None;
+    Py_DECREF(k);
+    int shared = attr_true(w, s_shared);
+    if (shared < 0) goto done;
+    int all_fresh = 1, none_fresh = 0;
+    if (fresh != Py_None) {
+        int f[3];
+        for (int i = 0; i < 3; i++) {
+            PyObject *v = PySequence_GetItem(fresh, i);
+            if (v == NULL) goto done;
+            f[i] = PyObject_IsTrue(v);
+            Py_DECREF(v);
+            if (f[i] < 0) goto done;
+        }
+        all_fresh = f[0] && f[1] && f[2];
+        none_fresh = !(f[0] || f[1] || f[2]);
+    }
+    if (!has_kernel || !shared || !(all_fresh || none_fresh)) { result = Py_False; goto done; }
+    double t_prev, dt_now, rtol, updates;
+    if (get_d(est, s_t_prev, &t_prev) || get_d(w, s_dt, &dt_now) || get_d(w, s_dt_rtol, &rtol)) goto done;
+    double dt = t - t_prev;
+    int predict = dt > 0.0;
+    if (predict && fabs(dt - dt_now) > rtol * dt_now) { result = Py_False; goto done; } /* F, B, Q to rebuild */
+    if (!(PyList_CheckExact(tau) || PyTuple_CheckExact(tau)) || PySequence_Fast_GET_SIZE(tau) != 3) {
+        result = Py_False; /* (the Python reads any sequence) */
+        goto done;
+    }
+    double u0 = seq_item(tau, 0), u1 = seq_item(tau, 1), u2 = seq_item(tau, 2);
+    if (PyErr_Occurred()) goto done;
+    /* WheelStateEstimator.update: count, then the shared update */
+    if (get_d(w, s_updates, &updates) || set_d(w, s_updates, updates + 1.0)) goto done;
+    if (kf3_shared_impl(w, predict, all_fresh, wa, ws, u0, u1, u2) < 0) goto done;
+    if (set_d(est, s_t_prev, t) < 0) goto done;
+    /* the odometry from the measured angles and the filtered speeds */
+    if ((odo = PyObject_GetAttr(est, s_odometry)) == NULL) goto done;
+    if ((meas = get_list(w, s_angle_meas_l, 3)) == NULL || (omega = get_list(w, s_omega_l, 3)) == NULL) goto done;
+    if (odo_impl(odo, meas, omega, (double *)self->x1.buf, (double *)self->x2.buf) < 0) goto done;
+    result = Py_True;
+done:
+    Py_XINCREF(result);
+    Py_DECREF(w);
+    Py_XDECREF(odo);
+    Py_XDECREF(meas);
+    Py_XDECREF(omega);
+    return result;
+}
+
+static PyMethodDef Est3_methods[] = {
+    {"update", (PyCFunction)(void (*)(void))est3, METH_FASTCALL,
+     "update(est, t, wheel_angle, wheel_speed, tau, fresh) -> True (StateEstimator.update done) or False."},
+    {NULL, NULL, 0, NULL},
+};
+
+static PyTypeObject Est3Type = {
+    PyVarObject_HEAD_INIT(NULL, 0)
+    .tp_name = "firmware_py._kernels.Est3",
+    .tp_basicsize = sizeof(Est3),
+    .tp_flags = Py_TPFLAGS_DEFAULT,
+    .tp_doc = "StateEstimator.update in the common case: Est3(odometry.x1, odometry.x2).update(est, t, ...).",
+    .tp_new = PyType_GenericNew,
+    .tp_init = (initproc)Est3_init,
+    .tp_dealloc = (destructor)Est3_dealloc,
+    .tp_methods = Est3_methods,
+};
 
 /* ------------------------------------------------------------------------------------------------------------
  * The DSC step (firmware_py/controllers/dsc.py, DSCController.step): eq. 11, 19, 16-18, 26 / 47, 7-8, 29, 23, in
@@ -894,6 +1123,8 @@ static PyTypeObject DSCCoreType = {
 static PyMethodDef module_methods[] = {
     {"levant3", (PyCFunction)(void (*)(void))levant3, METH_FASTCALL,
      "levant3(zeta1, zeta2, alpha, m, h, hl1, hl2): m Euler sub-steps of eq. 19 for 3 channels, in place."},
+    {"set_wheel_angles", (PyCFunction)(void (*)(void))set_wheel_angles, METH_FASTCALL,
+     "set_wheel_angles(ca1, sa1, ca2, sa2): the wheels' body angles for est3's odometry."},
     {"kf3_shared", (PyCFunction)(void (*)(void))kf3_shared, METH_FASTCALL,
      "kf3_shared(est, predict, fresh, wheel_angle, wheel_speed, u0, u1, u2): WheelStateEstimator._update_shared."},
     {NULL, NULL, 0, NULL},
@@ -906,7 +1137,8 @@ static struct PyModuleDef kernels_module = {
 
 PyMODINIT_FUNC PyInit__kernels(void)
 {
-    if (intern_names() < 0 || PyType_Ready(&RBFCoreType) < 0 || PyType_Ready(&DSCCoreType) < 0) {
+    if (intern_names() < 0 || intern_names2() < 0 || PyType_Ready(&RBFCoreType) < 0 || PyType_Ready(&DSCCoreType) < 0 ||
+        PyType_Ready(&Est3Type) < 0) {
         return NULL;
     }
     PyObject *m = PyModule_Create(&kernels_module);
@@ -916,6 +1148,12 @@ PyMODINIT_FUNC PyInit__kernels(void)
     Py_INCREF(&RBFCoreType);
     if (PyModule_AddObject(m, "RBFCore", (PyObject *)&RBFCoreType) < 0) {
         Py_DECREF(&RBFCoreType);
+        Py_DECREF(m);
+        return NULL;
+    }
+    Py_INCREF(&Est3Type);
+    if (PyModule_AddObject(m, "Est3", (PyObject *)&Est3Type) < 0) {
+        Py_DECREF(&Est3Type);
         Py_DECREF(m);
         return NULL;
     }

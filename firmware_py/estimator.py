@@ -34,6 +34,9 @@ from firmware_py.model import _CA1, _CA2, _SA1, _SA2, RobotParams, input_matrix,
 
 TWO_PI = 2.0 * math.pi
 
+if kernels.c is not None:  # the odometry of the compiled update: the wheel angles' cos and sin, these very floats
+    kernels.c.set_wheel_angles(_CA1, _SA1, _CA2, _SA2)
+
 FloatSeq = Sequence[float] | np.ndarray
 
 
@@ -888,6 +891,11 @@ class StateEstimator:
         w = self.wheels
         self._meas = getattr(w, "angle_meas_l", w.angle_meas)
         self._omega = getattr(w, "omega_l", w.omega)
+        #: the whole update in the compiled kernel in the common case (the wheels' covariance shared, every wheel
+        #: fresh or none, no new dt): :meth:`update`'s calls below in C, the same bits; the wheels' ``compiled``
+        #: decides (tests/test_kernels.py)
+        self._est3 = (kernels.c.Est3(self.x1, self.x2).update
+                      if kernels.c is not None and getattr(w, "_kf3", None) is not None else None)
 
     def reset(self, x1_0: FloatSeq, x2_0: FloatSeq) -> None:
         """Set the initial pose and velocity; the next :meth:`update` takes the first reading.
@@ -933,6 +941,9 @@ class StateEstimator:
             Which wheels' readings are new since the previous update (default all); stale wheels are predicted
             from their filter instead of re-fusing an old reading as if it were current.
         """
+        fast = self._est3
+        if fast is not None and fast(self, t, wheel_angle, wheel_speed, tau_cmd, fresh):
+            return  # (the common case, done in C)
         wheels = self.wheels
         if not self.use_speed:
             wheel_speed = None

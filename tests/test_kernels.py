@@ -270,3 +270,48 @@ def test_kalman_kernel_is_the_python_bit_for_bit(mode: str, seed: int) -> None:
         assert np.array_equal(fast.P, ref.P), k
     assert (fast.shared_updates, fast.steady_updates) == (ref.shared_updates, ref.steady_updates)
     assert fast.shared_updates > 100 and fast.steady_updates > 100  # both branches of the kernel did run
+
+
+@needs_kernels
+@pytest.mark.parametrize("mode", ["odrive", "angle-only", "dji-wrapped", "realtime-sigma"])
+def test_the_compiled_estimator_update_is_the_python_bit_for_bit(mode: str) -> None:
+    # StateEstimator.update in C (est3) where the case is the common one, the Python otherwise: pose and velocity
+    # after every update are the same floats as the Python's alone, through dropouts, rebuilds and repeats
+    from firmware_py.estimator import StateEstimator, WheelStateEstimator
+    from tests.test_estimator_inplace import MODES, PAPER, frame_sequence
+
+    opts, use_speed = MODES[mode]
+    fast = StateEstimator(PAPER, WheelStateEstimator(PAPER, **opts), use_speed=use_speed)
+    ref = StateEstimator(PAPER, WheelStateEstimator(PAPER, compiled=False, **opts), use_speed=use_speed)
+    assert fast._est3 is not None and ref._est3 is None
+    in_c = [0]
+    est3 = fast._est3
+
+    def counting(*args: object) -> bool:
+        done = est3(*args)
+        in_c[0] += bool(done)
+        return done
+
+    fast._est3 = counting
+    frames = frame_sequence(9, 4000, fast.wheels.angle_period)
+    rng = random.Random(2)
+    runs = [(1e-3 * (1 + rng.uniform(-0.01, 0.01)), None) for _ in range(1500)]  # every wheel fresh: the C path
+    for est in (fast, ref):
+        est.reset([0.3, -0.2, 0.1], [0.05, 0.0, 0.02])
+    t = 0.0
+    calls = 0
+    for k, (dt, angle, speed, tau, fresh) in enumerate(frames[:1] + [(d, *frames[1][1:4], f) for d, f in runs]
+                                                       + frames[1:]):
+        t += dt
+        angle = [a + 2.0 * t for a in angle]  # the wheels turning
+        if k % 11 == 0:
+            angle, speed = np.array(angle), np.array(speed)  # numpy inputs read element by element
+        for est in (fast, ref):
+            est.update(t, angle, speed, tau, fresh)
+        assert (fast.x1_l, fast.x2_l) == (ref.x1_l, ref.x2_l), k
+        assert np.array_equal(fast.x1, ref.x1) and np.array_equal(fast.x2, ref.x2), k
+        assert fast.wheels.angle_meas_l == ref.wheels.angle_meas_l and np.array_equal(fast.wheels.P, ref.wheels.P)
+        calls += 1
+    assert fast.wheels.updates == ref.wheels.updates == calls - 1
+    assert in_c[0] > 1000 and calls - in_c[0] > 500  # both paths ran: C in the common case, the Python otherwise
+    assert abs(fast.x1_l[0] - 0.3) > 1e-3  # the pose moved

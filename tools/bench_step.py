@@ -13,6 +13,7 @@ from pathlib import Path
 
 import numpy as np
 
+from firmware_py import kernels
 from firmware_py.config import load_config
 from firmware_py.controllers import CONTROLLERS, make_controller
 from hil.sim import simulate
@@ -20,9 +21,20 @@ from hil.sim import simulate
 PAPER_YAML = Path(__file__).resolve().parents[1] / "config" / "paper.yaml"  # the paper's scenario and law
 
 
-def time_steps(name: str, cfg, t: np.ndarray, X1: np.ndarray, X2: np.ndarray) -> np.ndarray:
+def _make(name: str, cfg, compiled: bool):
+    """Controller ``name``, with the compiled kernels (where built) or on the pure-Python blocks."""
+    if compiled:
+        return make_controller(name, cfg)
+    saved, kernels.c = kernels.c, None
+    try:
+        return make_controller(name, cfg)
+    finally:
+        kernels.c = saved
+
+
+def time_steps(name: str, cfg, t: np.ndarray, X1: np.ndarray, X2: np.ndarray, compiled: bool = True) -> np.ndarray:
     """Per-step wall times [µs] of controller ``name`` replaying a recorded trajectory."""
-    c = make_controller(name, cfg)
+    c = _make(name, cfg, compiled)
     x1, x2 = np.empty(3), np.empty(3)
     n = len(t)
     dt = np.empty(n)
@@ -42,8 +54,8 @@ def time_steps(name: str, cfg, t: np.ndarray, X1: np.ndarray, X2: np.ndarray) ->
 
 
 def time_blocks(cfg, X2: np.ndarray, reps: int) -> dict[str, float]:
-    """Median µs of the eq. 26 blocks in isolation."""
-    c = make_controller("blf-dsc", cfg)
+    """Median µs of the eq. 26 blocks in isolation (the pure-Python blocks)."""
+    c = _make("blf-dsc", cfg, False)
     out: dict[str, float] = {}
     clock = time.perf_counter
     x2 = X2[len(X2) // 2].copy()
@@ -84,22 +96,31 @@ def main() -> None:
     period_us = cfg.sim.Ts * 1e6
     print(f"controller step time over {len(t)} steps of the paper scenario (replayed states), "
           f"control period {period_us:.0f} µs")
-    print(f"{'controller':<15}{'p50 µs':>9}{'p99 µs':>9}{'max µs':>9}{'p50/period':>12}")
+    print(f"compiled kernels: {'built' if kernels.c is not None else 'not built (or OMR_PURE_PYTHON set)'}")
+    print(f"{'controller':<15}{'arithmetic':<12}{'p50 µs':>9}{'p99 µs':>9}{'max µs':>9}{'p50/period':>12}")
     res = {}
     for name in CONTROLLERS:
-        time_steps(name, cfg, t[:2000], X1[:2000], X2[:2000])  # warm-up
-        dt = time_steps(name, cfg, t, X1, X2)
-        res[name] = dt
-        p50, p99 = np.percentile(dt, [50, 99])
-        print(f"{name:<15}{p50:>9.1f}{p99:>9.1f}{dt.max():>9.1f}{p50 / period_us:>11.1%}")
+        has_kernel = kernels.c is not None and hasattr(CONTROLLERS[name], "_core_params")  # (PD has none)
+        for compiled in ((True, False) if has_kernel else (False,)):
+            time_steps(name, cfg, t[:2000], X1[:2000], X2[:2000], compiled)  # warm-up
+            dt = time_steps(name, cfg, t, X1, X2, compiled)
+            res[name, compiled] = dt
+            p50, p99 = np.percentile(dt, [50, 99])
+            label = "C" if compiled else "Python"
+            print(f"{name:<15}{label:<12}{p50:>9.1f}{p99:>9.1f}{dt.max():>9.1f}{p50 / period_us:>11.1%}")
+    if kernels.c is not None:
+        r = np.median(res["blf-dsc", False]) / np.median(res["blf-dsc", True])
+        print(f"blf-dsc step, Python / C (p50): {r:.1f}×")
     blocks = time_blocks(cfg, X2, 5000)
-    p50 = float(np.median(res["blf-dsc"]))
-    print(f"\neq. 26 step breakdown (block medians in isolation; share of the {p50:.1f} µs step median):")
+    p50 = float(np.median(res["blf-dsc", False]))
+    print(f"\neq. 26 step on the pure-Python blocks, breakdown (block medians in isolation; share of the "
+          f"{p50:.1f} µs step median):")
     for k, v in blocks.items():
         print(f"  {k:<36}{v:>7.2f} µs  {v / p50:>6.1%}")
     print(f"  {'rest (errors, law, saturation, logging)':<36}{p50 - sum(blocks.values()):>7.2f} µs  "
           f"{1 - sum(blocks.values()) / p50:>6.1%}")
-    print(f"\nratio blf-dsc / pd step (p50): {np.median(res['blf-dsc']) / np.median(res['pd']):.2f}×")
+    print(f"\nratio blf-dsc / pd step, both in Python (p50): "
+          f"{np.median(res['blf-dsc', False]) / np.median(res['pd', False]):.2f}×")
 
 
 if __name__ == "__main__":
