@@ -55,6 +55,9 @@ def test_hil_metrics_have_loop_can_estimator_and_safety(hil_run):
     protocol, m, _, folder = hil_run
     for key in ("rate_hz", "deadline_misses", "jitter_us", "step_us"):
         assert key in m["loop"]
+    from firmware_py import kernels
+
+    assert m["loop"]["kernels"] == kernels.name()  # which arithmetic ran: "c" (compiled) or "python"
     assert set(m["loop"]["jitter_us"]) >= {"p50", "p99", "max"} and set(m["loop"]["step_us"]) >= {"p50", "p99"}
     per_cycle_rx = 3  # one motion feedback per wheel per cycle (plus ODrive heartbeats)
     assert m["can"]["rx"] >= per_cycle_rx * 50_000 and m["can"]["rejected"] == 0 and m["can"]["dropped"] == 0

@@ -42,11 +42,19 @@ def test_the_kernels_are_built_where_ci_requires_them() -> None:
     assert kernels.name() == "c"
 
 
-def test_omr_pure_python_turns_the_kernels_off() -> None:
+def test_omr_pure_python_turns_the_kernels_off(tmp_path: Path) -> None:
     code = "from firmware_py import kernels; print(kernels.name())"
     env = {**os.environ, "OMR_PURE_PYTHON": "1"}
     out = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True, check=True)
     assert out.stdout.strip() == "python"
+    # and a run says so: the loop line and metrics.json
+    run = subprocess.run([sys.executable, "-m", "firmware_py", "hil", "--duration", "0.3", "--no-figures",
+                          "--out", str(tmp_path)], env=env, capture_output=True, text=True, cwd=ROOT)
+    assert run.returncode == 0, run.stderr
+    assert "python kernels" in run.stdout
+    import json
+
+    assert json.loads((tmp_path / "blf-dsc" / "metrics.json").read_text())["loop"]["kernels"] == "python"
 
 
 @needs_kernels

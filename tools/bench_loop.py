@@ -239,8 +239,10 @@ def cell(r: dict[str, Any]) -> tuple[str, str, str, str]:
 # --------------------------------------------------------------------------------------------------
 
 
-def judge_fault(r: dict[str, Any], expected: dict[str, Any], wheel: int | None = None) -> tuple[bool, str]:
-    """As the scenario's ``expected:`` says (a safe stop also naming ``wheel``), every bound held."""
+def judge_fault(r: dict[str, Any], expected: dict[str, Any], wheel: int | None = None,
+                not_before: float | None = None) -> tuple[bool, str]:
+    """As the scenario's ``expected:`` says (a safe stop also naming ``wheel``, and not before ``not_before`` s of
+    loop time: a stop before the fault starts is not the fault's), every bound held."""
     if "error" in r:
         return False, "error: " + r["error"][:80]
     reason = r["stop_reason"]
@@ -251,8 +253,11 @@ def judge_fault(r: dict[str, Any], expected: dict[str, Any], wheel: int | None =
         ok = reason == expected.get("stop_reason") and r["rc"] == 1 and held
         if wheel is not None and f"wheel {wheel} " not in (r.get("stop_detail") or ""):
             ok = False
+    early = (not_before is not None and reason != "completed" and r.get("stop_time_s") is not None
+             and r["stop_time_s"] < not_before)
+    ok = ok and not early
     what = reason if reason == "completed" else f"{reason} at {_f(r['stop_time_s'], '{:.3f}')} s"
-    return ok, what + ("" if held else " (a bound was crossed)")
+    return ok, what + ("" if held else " (a bound was crossed)") + (" (before the fault)" if early else "")
 
 
 def outcomes(tree: Path, tmp: Path, runs: int, duration: float, label: str) -> list[str]:
@@ -273,13 +278,18 @@ def outcomes(tree: Path, tmp: Path, runs: int, duration: float, label: str) -> l
         data = yaml.safe_load(f.read_text()) or {}
         exp = data.get("expected", {})
         wheel = None  # the wheel a safe stop must name (bus-silence: the first in order)
+        not_before = None  # a safe stop comes after the fault starts (the loop's clock runs ≈ 0.3 s behind the
+        # plant's, which starts at the first torque: 0.5 s of slack)
         if exp.get("outcome") == "safe_stop":
             wheel = next((data[k]["wheel"] for k in ("wheel_dropout", "driver_error") if k in data), 0)
+            starts = [v.get(k) for v in data.values() if isinstance(v, dict) for k in ("start_s", "at_s")]
+            starts = [float(x) for x in starts if isinstance(x, (int, float))]
+            not_before = min(starts) - 0.5 if starts else None
         res = []
         for k in range(runs):
             r = omr_hil(tree, ["--config", "config/paper.yaml", "--clock", "realtime", "--faults",
                                f"config/faults/{f.name}"], duration, tmp / f"{label}-{f.stem}-{k}")
-            ok, what = judge_fault(r, exp, wheel)
+            ok, what = judge_fault(r, exp, wheel, not_before)
             res.append((ok, what + ("" if "error" in r else f", {r['miss_pct']:.1f} % misses")))
         want = exp.get("outcome", "completes") + (f" ({exp['stop_reason']})" if exp.get("stop_reason") else "")
         lines.append(f"| faults/{f.name} (odrive, realtime, {duration:g} s) | {want} | "
