@@ -50,37 +50,6 @@ static int write3(PyObject *list, const double v[3])
     return 0;
 }
 
-/* m explicit Euler sub-steps of length h of eq. 19 for three channels, alpha held fixed: zeta1 = p, zeta2 = q
- * advanced in place (hl1 = h lambda1, hl2 = h lambda2); LevantDifferentiator._update3's arithmetic */
-static void levant_raw(double p[3], double q[3], const double a[3], long m, double h, double hl1, double hl2)
-{
-    for (long j = 0; j < m; j++) {
-        for (int i = 0; i < 3; i++) {
-            double e = p[i] - a[i]; /* eq. 19: e = zeta1 - alpha */
-            if (e > 0.0) {
-                p[i] += h * q[i] - hl1 * sqrt(e); /* zeta1' = nu = -lambda1 |e|^1/2 sign(e) + zeta2 */
-                q[i] -= hl2;                      /* zeta2' = -lambda2 sign(e) */
-            } else if (e < 0.0) {
-                p[i] += h * q[i] + hl1 * sqrt(-e);
-                q[i] += hl2;
-            } else {
-                p[i] += h * q[i];
-            }
-        }
-    }
-}
-
-/* sin(theta + alpha_i), cos(theta + alpha_i) of wheels 1 and 2 from st = sin theta, ct = cos theta (alpha_0 = 0):
- * sin(t+a) = st ca + ct sa, cos(t+a) = ct ca - st sa, as firmware_py/model.py writes them */
-static void wheel_trig(double st, double ct, double ca1, double sa1, double ca2, double sa2, double *s1, double *c1,
-                       double *s2, double *c2)
-{
-    *s1 = st * ca1 + ct * sa1;
-    *c1 = ct * ca1 - st * sa1;
-    *s2 = st * ca2 + ct * sa2;
-    *c2 = ct * ca2 - st * sa2;
-}
-
 /* levant3(zeta1, zeta2, alpha, m, h, hl1, hl2): m explicit Euler sub-steps of length h of eq. 19 for the three
  * channels, alpha held fixed; zeta1, zeta2 (lists of 3 floats) are advanced in place. hl1 = h lambda1,
  * hl2 = h lambda2. */
@@ -106,7 +75,20 @@ static PyObject *levant3(PyObject *self, PyObject *const *args, Py_ssize_t nargs
     if (PyErr_Occurred()) {
         return NULL;
     }
-    levant_raw(p, q, a, m, h, hl1, hl2);
+    for (long j = 0; j < m; j++) {
+        for (int i = 0; i < 3; i++) {
+            double e = p[i] - a[i]; /* eq. 19: e = zeta1 - alpha */
+            if (e > 0.0) {
+                p[i] += h * q[i] - hl1 * sqrt(e); /* zeta1' = nu = -lambda1 |e|^1/2 sign(e) + zeta2 */
+                q[i] -= hl2;                      /* zeta2' = -lambda2 sign(e) */
+            } else if (e < 0.0) {
+                p[i] += h * q[i] + hl1 * sqrt(-e);
+                q[i] += hl2;
+            } else {
+                p[i] += h * q[i];
+            }
+        }
+    }
     if (write3(z1s, p) < 0 || write3(z2s, q) < 0) {
         return NULL;
     }
@@ -698,8 +680,8 @@ static int odo_impl(PyObject *odo, PyObject *wa, PyObject *ws, double *x1a, doub
         double dtheta = r / (3.0 * L) * (d0 + d1 + d2); /* delta theta = r/(3L) sum delta phi_i */
         double th = X2 + 0.5 * dtheta;                   /* theta_mid */
         double st = sin(th), ct = cos(th);
-        double s1, c1, s2, c2;
-        wheel_trig(st, ct, CA1, SA1, CA2, SA2, &s1, &c1, &s2, &c2);
+        double s1 = st * CA1 + ct * SA1, c1 = ct * CA1 - st * SA1;
+        double s2 = st * CA2 + ct * SA2, c2 = ct * CA2 - st * SA2;
         double k = 2.0 * r / 3.0;
         double q[3] = {X0 + k * (-st * d0 - s1 * d1 - s2 * d2), X1 + k * (ct * d0 + c1 * d1 + c2 * d2), X2 + dtheta};
         if (write3(x1, q) < 0) goto out;
@@ -707,7 +689,8 @@ static int odo_impl(PyObject *odo, PyObject *wa, PyObject *ws, double *x1a, doub
         /* the velocity at the new theta: q' = r P(theta)^-1 omega_w */
         st = sin(q[2]);
         ct = cos(q[2]);
-        wheel_trig(st, ct, CA1, SA1, CA2, SA2, &s1, &c1, &s2, &c2);
+        s1 = st * CA1 + ct * SA1; c1 = ct * CA1 - st * SA1;
+        s2 = st * CA2 + ct * SA2; c2 = ct * CA2 - st * SA2;
         double v[3] = {k * (-st * w0 - s1 * w1 - s2 * w2), k * (ct * w0 + c1 * w1 + c2 * w2),
                        r / (3.0 * L) * (w0 + w1 + w2)};
         if (write3(x2, v) < 0) goto out;
@@ -1028,8 +1011,8 @@ static PyObject *DSCCore_step(DSCCore *self, PyObject *const *args, Py_ssize_t n
     /* v = G^-1(theta) u (firmware_py/model.py, ReducedModel.g_inv_apply) */
     double sn = sin(theta), cs = cos(theta);
     double gx = p[P_GI_XY], c = p[P_GI_W] * u[2];
-    double s1, c1, s2, c2;
-    wheel_trig(sn, cs, p[P_CA1], p[P_SA1], p[P_CA2], p[P_SA2], &s1, &c1, &s2, &c2);
+    double s1 = sn * p[P_CA1] + cs * p[P_SA1], c1 = cs * p[P_CA1] - sn * p[P_SA1];
+    double s2 = sn * p[P_CA2] + cs * p[P_SA2], c2 = cs * p[P_CA2] - sn * p[P_SA2];
     double v[3] = {gx * (-sn * u[0] + cs * u[1]) + c, gx * (-s1 * u[0] + c1 * u[1]) + c,
                    gx * (-s2 * u[0] + c2 * u[1]) + c};
     if (!(v[0] - v[0] == 0.0 && v[1] - v[1] == 0.0 && v[2] - v[2] == 0.0)) { /* NaN or +-Inf */
@@ -1098,7 +1081,20 @@ static PyObject *DSCCore_step(DSCCore *self, PyObject *const *args, Py_ssize_t n
     for (int i = 0; i < 3; i++) {
         z1v[i] = item_d(self->zeta1, i);
     }
-    levant_raw(z1v, zeta2, a, m, h, hl1, hl2); /* eq. 19 */
+    for (long j = 0; j < m; j++) {
+        for (int i = 0; i < 3; i++) {
+            double e = z1v[i] - a[i]; /* eq. 19 */
+            if (e > 0.0) {
+                z1v[i] += h * zeta2[i] - hl1 * sqrt(e);
+                zeta2[i] -= hl2;
+            } else if (e < 0.0) {
+                z1v[i] += h * zeta2[i] + hl1 * sqrt(-e);
+                zeta2[i] += hl2;
+            } else {
+                z1v[i] += h * zeta2[i];
+            }
+        }
+    }
     if (write3(self->zeta1, z1v) < 0 || write3(self->zeta2, zeta2) < 0) return NULL;
     if (dsc_log(self, sig, xd, vd, rho) < 0) return NULL;
     return PyLong_FromLong(0);
@@ -1141,19 +1137,31 @@ static struct PyModuleDef kernels_module = {
 
 PyMODINIT_FUNC PyInit__kernels(void)
 {
-    if (intern_names() < 0 || intern_names2() < 0) {
+    if (intern_names() < 0 || intern_names2() < 0 || PyType_Ready(&RBFCoreType) < 0 || PyType_Ready(&DSCCoreType) < 0 ||
+        PyType_Ready(&Est3Type) < 0) {
         return NULL;
     }
     PyObject *m = PyModule_Create(&kernels_module);
     if (m == NULL) {
         return NULL;
     }
-    PyTypeObject *types[] = {&RBFCoreType, &Est3Type, &DSCCoreType};
-    for (size_t i = 0; i < sizeof types / sizeof types[0]; i++) {
-        if (PyModule_AddType(m, types[i]) < 0) { /* readies the type, adds it as RBFCore, Est3, DSCCore */
-            Py_DECREF(m);
-            return NULL;
-        }
+    Py_INCREF(&RBFCoreType);
+    if (PyModule_AddObject(m, "RBFCore", (PyObject *)&RBFCoreType) < 0) {
+        Py_DECREF(&RBFCoreType);
+        Py_DECREF(m);
+        return NULL;
+    }
+    Py_INCREF(&Est3Type);
+    if (PyModule_AddObject(m, "Est3", (PyObject *)&Est3Type) < 0) {
+        Py_DECREF(&Est3Type);
+        Py_DECREF(m);
+        return NULL;
+    }
+    Py_INCREF(&DSCCoreType);
+    if (PyModule_AddObject(m, "DSCCore", (PyObject *)&DSCCoreType) < 0) {
+        Py_DECREF(&DSCCoreType);
+        Py_DECREF(m);
+        return NULL;
     }
     return m;
 }
