@@ -10,7 +10,7 @@ $(BIN)/python:
 	$(PY) -m venv $(VENV)
 	$(BIN)/python -m pip install -q --upgrade pip
 
-$(STAMP): $(BIN)/python pyproject.toml firmware_py/_kernels.c
+$(STAMP): $(BIN)/python pyproject.toml firmware_py/_kernels.c drivers/_codec.c
 	$(BIN)/python -m pip install -q -e '.[test]'
 	touch $(STAMP)
 

@@ -253,11 +253,19 @@ class DJIProtocol(MotorProtocol):
         self._prev_t = [math.nan] * n
 
     def reset(self) -> None:
-        n = self.n_wheels
-        self._count = [0.0] * n
-        self._prev_raw = [-1.0] * n
-        self._prev_rpm = [0.0] * n
-        self._prev_t = [math.nan] * n
+        n = self.n_wheels  # in place: compiled_codec() handed these lists out
+        self._count[:] = [0.0] * n
+        self._prev_raw[:] = [-1.0] * n
+        self._prev_rpm[:] = [0.0] * n
+        self._prev_t[:] = [math.nan] * n
+
+    def compiled_codec(self) -> tuple[object, ...] | None:
+        self._require_configured()
+        return (1, self._index, self._rpm_limit, self._count, self._prev_raw, self._prev_rpm, self._prev_t,
+                self._torque_constant, self._tx, self._slots, self.speed_aided_unwrap, self._full_scale_f,
+                self._A_per_raw, float(self._raw_limit), float(ANGLE_COUNTS), _TURN, _HALF_TURN,
+                _SPEED_AIDED_MAX_GAP_S, _RAD_PER_COUNT, _RAD_S_PER_RPM, FEEDBACK_ID_BASE + MIN_ESC_ID,
+                FEEDBACK_ID_BASE + MAX_ESC_ID)
 
     def torque_messages(self, torques_motor_Nm: Sequence[float]) -> list[can.Message]:
         lim = float(self._raw_limit)

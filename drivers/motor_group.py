@@ -14,6 +14,7 @@ import can
 import numpy as np
 from can.bus import BusABC
 
+from drivers import compiled
 from drivers.protocol import REJECT_REASONS, MotorProtocol
 from drivers.wheel import WheelConfig, WheelFeedback
 
@@ -48,6 +49,8 @@ class MotorGroup:
     max_drain : int
         Once every wheel is fresh, ``collect`` reads at most this many further frames already queued (enough
         for the backlog of a stall of ~0.1 s at 4 frames/ms: older frames must not be left for the next cycle).
+    pure_python : bool
+        Run the cycle in Python even where the compiled one is built (tests compare the two).
 
     Attributes
     ----------
@@ -61,6 +64,10 @@ class MotorGroup:
     The cycle (:meth:`send_torques`, :meth:`collect`, :meth:`handle`) allocates nothing of its own: no iterator
     objects, no numpy scalars, counters kept as floats (what the bus itself allocates is the bus's: python-can's
     socketcan ``recv`` makes a new Message per frame).
+
+    Where ``drivers/_codec.c`` was built and the protocol provides its tables (``compiled_codec()``), the cycle
+    runs compiled (:attr:`compiled` True): the same decode, conversion and encoding, bit for bit, with the
+    python-can bus called as here. The Python below is the reference and the fallback.
     """
 
     def __init__(
@@ -73,6 +80,7 @@ class MotorGroup:
         kernel_filters: bool | None = None,
         send_timeout: float = 0.0,
         max_drain: int = 512,
+        pure_python: bool = False,
     ) -> None:
         protocol.configure(wheels)
         self.bus = bus
@@ -94,8 +102,6 @@ class MotorGroup:
         self._send = bus.send
         #: when set, every frame sent gets this timestamp (a lockstep HIL stamps its simulated time)
         self.tx_timestamp: float | None = None
-        #: when set, called with every rejected frame and its code (the bring-up notes unconfigured node ids)
-        self.on_reject: Callable[[can.Message, int], None] | None = None
         # counters as floats: an int above 256 is a new object each time it changes
         self._tx = self._rx = self._rejected = self._dropped = 0.0
         self._reject_counts = [0.0] * len(REJECT_REASONS)
@@ -104,6 +110,12 @@ class MotorGroup:
         self.kernel_filters = bool(kernel_filters)
         if self.kernel_filters:
             bus.set_filters(protocol.can_filters())
+        codec = protocol.compiled_codec() if compiled.c is not None and not pure_python else None
+        #: the compiled cycle (drivers/_codec.c), or None; it counts the frames of the cycle, the group the others
+        self._core = (compiled.c.GroupCore(codec, self.feedback, self._speed_scale, self._torque_scale,
+                                           self._seen_count, clock, self._reject_counts, can.CanError)
+                      if codec is not None and compiled.c is not None else None)
+        self._on_reject: Callable[[can.Message, int], None] | None = None
 
     # ---- context manager: always stop ------------------------------------------------------------
 
@@ -118,20 +130,36 @@ class MotorGroup:
     # ---- counters ---------------------------------------------------------------------------------
 
     @property
+    def compiled(self) -> bool:
+        """The cycle runs compiled (drivers/_codec.c)."""
+        return self._core is not None
+
+    @property
+    def on_reject(self) -> Callable[[can.Message, int], None] | None:
+        """When set, called with every rejected frame and its code (the bring-up notes unconfigured node ids)."""
+        return self._on_reject
+
+    @on_reject.setter
+    def on_reject(self, fn: Callable[[can.Message, int], None] | None) -> None:
+        self._on_reject = fn
+        if self._core is not None:
+            self._core.on_reject = fn
+
+    @property
     def tx(self) -> int:
-        return int(self._tx)
+        return int(self._tx + (self._core.tx if self._core is not None else 0.0))
 
     @property
     def rx(self) -> int:
-        return int(self._rx)
+        return int(self._rx + (self._core.rx if self._core is not None else 0.0))
 
     @property
     def rejected(self) -> int:
-        return int(self._rejected)
+        return int(self._rejected + (self._core.rejected if self._core is not None else 0.0))
 
     @property
     def dropped(self) -> int:
-        return int(self._dropped)
+        return int(self._dropped + (self._core.dropped if self._core is not None else 0.0))
 
     @property
     def reject_counts(self) -> list[int]:
@@ -157,6 +185,9 @@ class MotorGroup:
 
     def send_torques(self, tau_wheel: Sequence[float]) -> int:
         """Command wheel torques [N·m]; returns the number of frames sent (failures counted as dropped)."""
+        core = self._core
+        if core is not None:
+            return core.send(tau_wheel, self._send, self._send_timeout, self.tx_timestamp)  # type: ignore[no-any-return]
         tm = self._tau_motor
         inv = self._inv_torque_scale
         n = self._n
@@ -186,14 +217,17 @@ class MotorGroup:
 
     def handle(self, msg: can.Message) -> int:
         """Decode one received frame; returns the wheel index or a negative reject code."""
+        core = self._core
+        if core is not None:
+            return core.handle(msg)  # type: ignore[no-any-return]
         self._rx += 1.0
         fb = self.feedback
         i = self.protocol.decode(msg, fb)
         if i < 0:
             self._rejected += 1.0
             self._reject_counts[-i] += 1.0
-            if self.on_reject is not None:
-                self.on_reject(msg, i)
+            if self._on_reject is not None:
+                self._on_reject(msg, i)
             return i
         count = fb.motion_count.item(i)  # (.item: a Python float, not a numpy scalar object)
         if count != self._seen_count[i]:  # a motion frame (not a status frame): convert to the wheel side
@@ -236,6 +270,9 @@ class MotorGroup:
         bool
             True if every wheel got fresh feedback.
         """
+        core = self._core
+        if core is not None:
+            return core.collect(self._recv, deadline, self._max_drain)  # type: ignore[no-any-return]
         fb = self.feedback
         fb.fresh.fill(False)
         seen = self._seen
@@ -300,6 +337,8 @@ class MotorGroup:
 
     def reset_counters(self) -> None:
         self._tx = self._rx = self._rejected = self._dropped = 0.0
+        if self._core is not None:
+            self._core.tx = self._core.rx = self._core.rejected = self._core.dropped = 0.0
         for i in range(len(self._reject_counts)):
             self._reject_counts[i] = 0.0
 

@@ -382,6 +382,11 @@ class ODriveProtocol(MotorProtocol):
             return REJECT_NODE
         return REJECT_UNKNOWN_ID
 
+    def compiled_codec(self) -> tuple[object, ...] | None:
+        self._require_configured()
+        return (0, self._encoder_index, self._heartbeat_index, self._vel_limit, self._tx, self._tx_data,
+                POS_LIMIT_REV, _TAU, self._limit, CMD_MASK, HEARTBEAT, GET_ENCODER_ESTIMATES)
+
     def startup_messages(self) -> list[can.Message]:
         """Per axis: Clear_Errors, Set_Controller_Mode (torque, passthrough), zero torque, closed loop."""
         self._require_configured()

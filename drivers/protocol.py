@@ -261,6 +261,15 @@ class MotorProtocol(ABC):
             whatever the id, DLC or payload.
         """
 
+    def compiled_codec(self) -> tuple[object, ...] | None:
+        """This protocol's tables and state for the compiled cycle (``drivers/_codec.c``), or None: Python only.
+
+        The tuple holds the protocol's own objects (its lookup dicts, its state lists, its torque frames): the
+        compiled decode works on the same state as :meth:`decode`, so the protocol must update those lists in
+        place (:meth:`reset` included) and rebind them only in :meth:`_configure`. Its layout is the C's.
+        """
+        return None
+
     # ---- set-up, shutdown, bookkeeping ------------------------------------------------------------
 
     @abstractmethod

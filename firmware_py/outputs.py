@@ -87,6 +87,7 @@ def loop_metrics(
         "bus_load": (group.tx + group.rx) * bits / (cfg.bus.bitrate * dur),
         "protocol": cfg.motors.protocol, "interface": cfg.bus.interface,
         "kernel_filters": group.kernel_filters,
+        "codec": "c" if group.compiled else "python",  # the motor group's cycle: compiled (drivers/_codec.c) or not
     }
     m["safety"] = safety.summary()
     if bring_up is not None:

@@ -144,7 +144,8 @@ def cmd_hil(a: argparse.Namespace) -> int:
     if lp.get("phase_us"):
         print("step phases p50/p99 µs: " + ", ".join(f"{k} {v['p50']:.0f}/{v['p99']:.0f}"
                                                      for k, v in lp["phase_us"].items()))
-    print(f"can: {cn['protocol']} on {cn['interface']}: tx {cn['tx']}, rx {cn['rx']}, dropped {cn['dropped']}, "
+    print(f"can: {cn['protocol']} on {cn['interface']} ({cn.get('codec', 'python')} codec): tx {cn['tx']}, "
+          f"rx {cn['rx']}, dropped {cn['dropped']}, "
           f"rejected {cn['rejected']}, bus load {100 * cn['bus_load']:.1f} %")
     print("estimator: velocity rms error " + ", ".join(f"{1000 * v:.2f}" for v in es["velocity_rms_error"])
           + " mm/s, mrad/s")

@@ -95,7 +95,7 @@ def _print_start_up(m: dict[str, Any], rc: int, folder: Path) -> None:
     lp = m["loop"]
     print(f"loop: {lp['rate_hz']:.0f} Hz, {lp['deadline_misses']} deadline misses, jitter p99 "
           f"{lp['jitter_us']['p99']:.0f} µs, step p99 {lp['step_us']['p99']:.0f} µs, "
-          f"{lp.get('kernels', 'python')} kernels")
+          f"{lp.get('kernels', 'python')} kernels, {m.get('can', {}).get('codec', 'python')} codec")
     print(f"max |x2|/kc2 (estimated): {', '.join(f'{v:.2f}' for v in m['max_state_ratio']['x2'])}; "
           f"max |τ|: {', '.join(f'{v:.3f}' for v in m['max_abs_torque'])} N·m")
     print(f"safety: {s['state']} ({s['stop_reason']}){': ' + s['stop_detail'] if rc else ''}")
