@@ -1,5 +1,6 @@
 /* Compiled kernels of the loop's hot path: the Levant differentiator's sub-steps (eq. 19), the RBF network
- * (eq. 16-18) with its adaptive law (eq. 29), and the wheel Kalman filters' update with one covariance.
+ * (eq. 16-18) with its adaptive law (eq. 29), the wheel Kalman filters' update with one covariance, and the realtime
+ * cycle's fusion rule (firmware_py/fusion.py).
  *
  * Optional: firmware_py/kernels.py imports this module when it was built (pip install compiles it; a machine
  * without a C compiler installs without it) and the pure-Python blocks run otherwise. The Python code in
@@ -824,6 +825,106 @@ static PyTypeObject Est3Type = {
 };
 
 /* ------------------------------------------------------------------------------------------------------------
+ * The realtime cycle's fusion rule (firmware_py/fusion.py, carry_forward), bound to the wheels' feedback arrays
+ * ---------------------------------------------------------------------------------------------------------- */
+
+typedef struct {
+    PyObject_HEAD
+    Py_buffer angle, speed, stamp, fresh; /* WheelFeedback's arrays: float64 x 3, bool */
+    Py_ssize_t n;
+} Carry;
+
+static void Carry_dealloc(Carry *self)
+{
+    if (self->angle.obj) PyBuffer_Release(&self->angle);
+    if (self->speed.obj) PyBuffer_Release(&self->speed);
+    if (self->stamp.obj) PyBuffer_Release(&self->stamp);
+    if (self->fresh.obj) PyBuffer_Release(&self->fresh);
+    Py_TYPE(self)->tp_free((PyObject *)self);
+}
+
+/* Carry(angle, speed, stamp, fresh) */
+static int Carry_init(Carry *self, PyObject *args, PyObject *kwds)
+{
+    (void)kwds;
+    PyObject *a, *w, *st, *f;
+    if (!PyArg_ParseTuple(args, "OOOO", &a, &w, &st, &f)) return -1;
+    if (get_f64(a, &self->angle, 1, "angle") < 0 || get_f64(w, &self->speed, 1, "speed") < 0 ||
+        get_f64(st, &self->stamp, 1, "stamp") < 0) {
+        return -1;
+    }
+    if (PyObject_GetBuffer(f, &self->fresh, PyBUF_C_CONTIGUOUS | PyBUF_FORMAT) < 0) {
+        self->fresh.obj = NULL;
+        return -1;
+    }
+    self->n = self->angle.shape[0];
+    if (self->fresh.ndim != 1 || self->fresh.itemsize != 1 || self->fresh.format == NULL ||
+        strcmp(self->fresh.format, "?") != 0 || self->fresh.shape[0] != self->n || self->speed.shape[0] != self->n ||
+        self->stamp.shape[0] != self->n) {
+        PyErr_SetString(PyExc_TypeError, "Carry: angle, speed, stamp (float64) and fresh (bool) of one length");
+        return -1;
+    }
+    return 0;
+}
+
+/* carry(t_now, max_age, angle_now, speed_now, fuse, carry): carry_forward on the bound arrays; angle_now,
+ * speed_now, fuse lists of n, carry None or a list of n speeds */
+static PyObject *Carry_carry(Carry *self, PyObject *const *args, Py_ssize_t nargs)
+{
+    if (nargs != 6) {
+        PyErr_SetString(PyExc_TypeError, "carry(t_now, max_age, angle_now, speed_now, fuse, carry)");
+        return NULL;
+    }
+    double t_now = PyFloat_AsDouble(args[0]), max_age = PyFloat_AsDouble(args[1]);
+    if (PyErr_Occurred()) return NULL;
+    PyObject *angle_now = args[2], *speed_now = args[3], *fuse = args[4], *carry = args[5];
+    Py_ssize_t n = self->n;
+    if (!PyList_CheckExact(angle_now) || !PyList_CheckExact(speed_now) || !PyList_CheckExact(fuse) ||
+        PyList_GET_SIZE(angle_now) != n || PyList_GET_SIZE(speed_now) != n || PyList_GET_SIZE(fuse) != n ||
+        (carry != Py_None && (!PyList_CheckExact(carry) || PyList_GET_SIZE(carry) != n))) {
+        PyErr_Format(PyExc_TypeError, "carry: angle_now, speed_now, fuse (and carry, or None) lists of %zd", n);
+        return NULL;
+    }
+    const double *angle = (const double *)self->angle.buf, *speed = (const double *)self->speed.buf,
+                 *stamp = (const double *)self->stamp.buf;
+    const unsigned char *fresh = (const unsigned char *)self->fresh.buf;
+    for (Py_ssize_t i = 0; i < n; i++) {
+        double a = angle[i];
+        double w = speed[i];
+        if (set_item(speed_now, i, w) < 0) return NULL;
+        if (carry != Py_None) {
+            w = PyFloat_AsDouble(PyList_GET_ITEM(carry, i));
+            if (w == -1.0 && PyErr_Occurred()) return NULL;
+        }
+        double age = t_now - stamp[i];
+        int ok = 0.0 <= age && age < max_age;
+        if (set_item(angle_now, i, ok ? a + w * age : a) < 0) return NULL;
+        PyObject *b = (ok && fresh[i]) ? Py_True : Py_False;
+        Py_INCREF(b);
+        PyList_SetItem(fuse, i, b);
+    }
+    Py_RETURN_NONE;
+}
+
+static PyMethodDef Carry_methods[] = {
+    {"carry", (PyCFunction)(void (*)(void))Carry_carry, METH_FASTCALL,
+     "carry(t_now, max_age, angle_now, speed_now, fuse, carry): fusion.carry_forward on the bound arrays."},
+    {NULL, NULL, 0, NULL},
+};
+
+static PyTypeObject CarryType = {
+    PyVarObject_HEAD_INIT(NULL, 0)
+    .tp_name = "firmware_py._kernels.Carry",
+    .tp_basicsize = sizeof(Carry),
+    .tp_flags = Py_TPFLAGS_DEFAULT,
+    .tp_doc = "firmware_py.fusion.carry_forward bound to the feedback arrays: Carry(angle, speed, stamp, fresh).",
+    .tp_new = PyType_GenericNew,
+    .tp_init = (initproc)Carry_init,
+    .tp_dealloc = (destructor)Carry_dealloc,
+    .tp_methods = Carry_methods,
+};
+
+/* ------------------------------------------------------------------------------------------------------------
  * The DSC step (firmware_py/controllers/dsc.py, DSCController.step): eq. 11, 19, 16-18, 26 / 47, 7-8, 29, 23, in
  * the paper's derivation order, the same expressions in the same order as the Python (which stays the reference)
  * ---------------------------------------------------------------------------------------------------------- */
@@ -1138,7 +1239,7 @@ static struct PyModuleDef kernels_module = {
 PyMODINIT_FUNC PyInit__kernels(void)
 {
     if (intern_names() < 0 || intern_names2() < 0 || PyType_Ready(&RBFCoreType) < 0 || PyType_Ready(&DSCCoreType) < 0 ||
-        PyType_Ready(&Est3Type) < 0) {
+        PyType_Ready(&Est3Type) < 0 || PyType_Ready(&CarryType) < 0) {
         return NULL;
     }
     PyObject *m = PyModule_Create(&kernels_module);
@@ -1160,6 +1261,12 @@ PyMODINIT_FUNC PyInit__kernels(void)
     Py_INCREF(&DSCCoreType);
     if (PyModule_AddObject(m, "DSCCore", (PyObject *)&DSCCoreType) < 0) {
         Py_DECREF(&DSCCoreType);
+        Py_DECREF(m);
+        return NULL;
+    }
+    Py_INCREF(&CarryType);
+    if (PyModule_AddObject(m, "Carry", (PyObject *)&CarryType) < 0) {
+        Py_DECREF(&CarryType);
         Py_DECREF(m);
         return NULL;
     }

@@ -12,9 +12,12 @@ filter predicts, the next readings correct.
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from typing import Any
 
-__all__ = ["carry_forward", "carry_speeds", "max_reading_age"]
+from firmware_py import kernels
+
+__all__ = ["carry_forward", "carry_speeds", "compiled_carry_forward", "max_reading_age"]
 
 
 def max_reading_age(Ts: float) -> float:
@@ -52,3 +55,13 @@ def carry_forward(angle: Any, speed: Any, stamp: Any, fresh: Any, t_now: float, 
         angle_now[i] = a + w * age if ok else a
         fuse[i] = ok and fresh[i]
         i += 1
+
+
+def compiled_carry_forward(angle: Any, speed: Any, stamp: Any, fresh: Any) -> Callable[..., None] | None:
+    """:func:`carry_forward` bound to these feedback arrays and compiled (``firmware_py/_kernels.c``), called with
+    the rest of its arguments ``(t_now, max_age, angle_now, speed_now, fuse, carry)`` (lists); None where the
+    kernels are not built. The same arithmetic, the same floats (``tests/test_kernels.py``); ``fuse`` gets Python
+    bools where the Python leaves numpy ones."""
+    if kernels.c is None:
+        return None
+    return kernels.c.Carry(angle, speed, stamp, fresh).carry  # type: ignore[no-any-return]

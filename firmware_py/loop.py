@@ -32,7 +32,7 @@ from firmware_py.config import Config
 from firmware_py.controllers import Controller
 from firmware_py.controllers.base import N_SIGNALS
 from firmware_py.estimator import StateEstimator
-from firmware_py.fusion import carry_forward, carry_speeds, max_reading_age
+from firmware_py.fusion import carry_forward, carry_speeds, compiled_carry_forward, max_reading_age
 from firmware_py.safety import SafetySupervisor
 from firmware_py.telemetry import TelemetryRing
 from firmware_py.timing import CLOCKS, DeadlineClock, LoopStats
@@ -166,10 +166,16 @@ class ControlLoop:
         carry = carry_speeds(est)
         max_age = max_reading_age(Ts)
         fb_angle, fb_speed, fb_stamp, fb_error, fresh = fb.angle, fb.speed, fb.stamp, fb.axis_error, fb.fresh
+        carry_c = compiled_carry_forward(fb_angle, fb_speed, fb_stamp, fresh)  # None: the Python below
         # telemetry views, made once (slicing per cycle would make a view object each time)
         sig_view = row[_C["sig0"] : _C["sig0"] + N_SIGNALS]
         true_view = row[_C["x"] : _C["x"] + 6]
         signals = ctrl.signals
+        # the signals copied buffer to buffer (a memoryview slice assignment: a tenth of np.copyto's cost)
+        sig_fast = isinstance(signals, np.ndarray) and signals.dtype == np.float64 and signals.flags.c_contiguous
+        sig_dst, sig_src = (memoryview(sig_view), memoryview(signals)) if sig_fast else (None, None)
+        if self.true_state is None:
+            true_view.fill(math.nan)  # no true state known: NaN in every row (nothing else writes these columns)
         # the controller's integrators advance by the elapsed period, at most the longest gap the supervisor
         # lets the loop continue after (safety.max_loop_gap_s) plus the period itself
         dt_max = self.safety.cfg.max_loop_gap_s + Ts
@@ -252,8 +258,11 @@ class ControlLoop:
                     # Realtime: each angle carried forward by its own age to the wall time of this cycle, a
                     # reading older than max_age not fused (firmware_py/fusion.py: the rule omr replay applies)
                     t_now = wall()
-                    carry_forward(fb_angle, fb_speed, fb_stamp, fresh, t_now, max_age, angle_now, speed,
-                                  fresh_est, carry)
+                    if carry_c is not None:
+                        carry_c(t_now, max_age, angle_now, speed, fresh_est, carry)
+                    else:
+                        carry_forward(fb_angle, fb_speed, fb_stamp, fresh, t_now, max_age, angle_now, speed,
+                                      fresh_est, carry)
                     est.update(t_now - t_est0, angle_now, speed, tau_prev, fresh_est)
                 t_estimated = perf()
                 tau_arr = ctrl.step(t, x1, x2, dt)
@@ -269,8 +278,6 @@ class ControlLoop:
                 t_done = perf()
                 if self.true_state is not None:
                     np.copyto(true_view, self.true_state())  # the plant at t, before it advances
-                else:
-                    true_view.fill(math.nan)
                 if self.after_send is not None:
                     self.after_send()
                 row[0] = t
@@ -278,7 +285,10 @@ class ControlLoop:
                 row[4], row[5], row[6] = x2[0], x2[1], x2[2]
                 row[7], row[8], row[9] = tau_cmd[0], tau_cmd[1], tau_cmd[2]
                 row[10] = n_fresh
-                np.copyto(sig_view, signals)
+                if sig_dst is not None:
+                    sig_dst[:] = sig_src
+                else:
+                    np.copyto(sig_view, signals)
                 row[o_ph] = 1e6 * (t_collected - t_wake)
                 row[o_ph + 1] = 1e6 * (t_estimated - t_collected)
                 row[o_ph + 2] = 1e6 * (t_controlled - t_estimated)

@@ -323,3 +323,36 @@ def test_the_compiled_estimator_update_is_the_python_bit_for_bit(mode: str) -> N
     assert fast.wheels.updates == ref.wheels.updates == calls - 1
     assert in_c[0] > 1000 and calls - in_c[0] > 500  # both paths ran: C in the common case, the Python otherwise
     assert abs(fast.x1_l[0] - 0.3) > 1e-3  # the pose moved
+
+
+@needs_kernels
+@pytest.mark.parametrize("with_carry", [False, True])
+def test_carry_forward_compiled_is_the_python_bit_for_bit(with_carry: bool) -> None:
+    """fusion.carry_forward (the realtime loop's rule, replay's too) against its compiled twin on the same arrays:
+    fresh and stale wheels, ages negative, zero, at and beyond max_age, NaN stamps and speeds."""
+    from firmware_py.fusion import carry_forward, compiled_carry_forward
+
+    rng = np.random.default_rng(5)
+    angle, speed, stamp, fresh = np.zeros(3), np.zeros(3), np.zeros(3), np.zeros(3, dtype=bool)
+    fn = compiled_carry_forward(angle, speed, stamp, fresh)
+    assert fn is not None
+    max_age = 0.005
+    for _ in range(3000):
+        angle[:] = rng.uniform(-50.0, 50.0, 3)
+        speed[:] = rng.choice([rng.uniform(-30.0, 30.0), math.nan, 0.0, -0.0], 3)
+        t_now = float(rng.uniform(0.0, 100.0))
+        ages = rng.choice([rng.uniform(0.0, max_age), 0.0, max_age, -1e-4, 0.02, math.nan, math.inf], 3)
+        stamp[:] = t_now - ages
+        fresh[:] = rng.random(3) < 0.7
+        carry = [float(v) for v in rng.uniform(-5.0, 5.0, 3)] if with_carry else None
+        outs = []
+        for f in (None, fn):
+            a_now, s_now, fuse = [0.0] * 3, [0.0] * 3, [False] * 3
+            if f is None:
+                carry_forward(angle, speed, stamp, fresh, t_now, max_age, a_now, s_now, fuse, carry)
+            else:
+                f(t_now, max_age, a_now, s_now, fuse, carry)
+            outs.append((np.array(a_now).tobytes(), np.array(s_now).tobytes(), [bool(x) for x in fuse]))
+        assert outs[0] == outs[1], (angle, speed, stamp, fresh, t_now, carry)
+    with pytest.raises(TypeError, match="lists of 3"):
+        fn(0.0, max_age, np.zeros(3), [0.0] * 3, [False] * 3, None)

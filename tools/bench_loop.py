@@ -178,12 +178,37 @@ def run_floor(policy: str, duration: float) -> dict[str, Any]:
 
 
 def base_tree(sha: str) -> Path:
-    """A detached worktree of ``sha`` under /tmp (made once, reused)."""
+    """A detached worktree of ``sha`` under /tmp (made once, reused), its C extensions built in place."""
     path = Path(tempfile.gettempdir()) / f"omr-bench-base-{sha}"
     if not (path / "firmware_py").is_dir():
         subprocess.run(["git", "-C", str(ROOT), "worktree", "add", "--detach", "--force", str(path), sha],
                        check=True, capture_output=True)
+    build_extensions_in_place(path)
     return path
+
+
+def build_extensions_in_place(tree: Path) -> None:
+    """Compile the tree's optional C extensions (pyproject.toml ``ext-modules``) next to their sources, as
+    ``pip install -e`` would, so that a run with PYTHONPATH=tree uses them; a failed build leaves that tree on
+    its pure-Python fallback (its runs say so: metrics.json ``loop.kernels``)."""
+    import sysconfig
+
+    try:
+        import tomllib
+    except ImportError:  # Python 3.10
+        print(f"# {tree}: its C extensions are not built (reading pyproject.toml needs Python 3.11)")
+        return
+    exts = tomllib.loads((tree / "pyproject.toml").read_text())["tool"]["setuptools"].get("ext-modules", [])
+    cc = (sysconfig.get_config_var("CC") or "cc").split()
+    for e in exts:
+        out = tree / (e["name"].replace(".", "/") + sysconfig.get_config_var("EXT_SUFFIX"))
+        if out.exists():
+            continue
+        cmd = [*cc, "-shared", "-fPIC", *e.get("extra-compile-args", []), f"-I{sysconfig.get_paths()['include']}",
+               *(str(tree / s) for s in e["sources"]), "-o", str(out), "-lm"]
+        r = subprocess.run(cmd, capture_output=True, text=True)
+        if r.returncode != 0:
+            print(f"# {tree}: {e['name']} not built ({r.stderr.strip()[:200]}): its pure-Python path runs")
 
 
 def omr_hil(tree: Path, args: list[str], duration: float, out: Path) -> dict[str, Any]:
