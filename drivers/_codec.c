@@ -654,6 +654,10 @@ static PyObject *GroupCore_send(GroupCore *self, PyObject *const *args, Py_ssize
     Py_ssize_t n = self->n;
     double tm[MAX_WHEELS];
     PyObject *tau = args[0];
+    if ((PyList_CheckExact(tau) || PyTuple_CheckExact(tau)) && PySequence_Fast_GET_SIZE(tau) < n) {
+        PyErr_Format(PyExc_IndexError, "send: %zd wheel torques needed", n);
+        return NULL;
+    }
     for (Py_ssize_t i = 0; i < n; i++) {
         double v;
         if (PyList_CheckExact(tau) || PyTuple_CheckExact(tau)) {

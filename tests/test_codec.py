@@ -283,6 +283,8 @@ def test_send_torques_sends_the_same_frames(protocol: str) -> None:
         g.bus.fail = lambda k: ValueError("not a CAN error")  # type: ignore[attr-defined]
         with pytest.raises(ValueError, match="not a CAN error"):
             g.send_torques([0.1, 0.2, 0.3])
+        with pytest.raises(IndexError):  # fewer torques than wheels
+            g.send_torques([0.1, 0.2])
 
 
 @needs_codec
