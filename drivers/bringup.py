@@ -28,6 +28,7 @@ from dataclasses import dataclass, field
 from typing import Protocol
 
 import can
+import numpy as np
 
 from drivers.motor_group import MotorGroup
 from drivers.protocol import REJECT_NODE, Since, Step
@@ -82,16 +83,70 @@ class RealtimeWait:
 
 class LockstepWait:
     """A period of a lockstep plant in another process: it answers each cycle's commands with one feedback
-    per wheel (and its heartbeats when due); wait for them, at most ``timeout_s``."""
+    per wheel (and its heartbeats when due); wait for them, at most ``timeout_s``.
+
+    The plant completes a cycle whenever it has received a cycle's worth of torque-command frames (whoever sent
+    them: the bring-up's steps send some of their own) and announces its power-on with one unsolicited feedback
+    per wheel. Only when this side counts both can every read be paired with the command it answers: call
+    :meth:`power_on` before the bring-up sends anything. A wait that timed out (an answer later than
+    ``timeout_s``) and a step's own torque frames leave answers in flight, which do no harm during the bring-up;
+    :meth:`finish` — between the bring-up and the loop's first cycle — reads until none is outstanding, so that
+    the loop's cycle k reads the answer to its cycle k − 1 and not a bring-up answer still in flight. Without
+    :meth:`power_on` nothing is counted (a frame sent before the plant's socket was open is lost; one queued
+    before it served is answered after its power-on feedback: no count could tell them apart).
+    """
 
     simulated = True
 
-    def __init__(self, group: MotorGroup, timeout_s: float) -> None:
+    def __init__(self, group: MotorGroup, timeout_s: float, settle_s: float = 5.0) -> None:
         self.group = group
         self.timeout_s = float(timeout_s)
+        #: longest wait of :meth:`finish` for the outstanding answers (``omr plant`` moves its drives' clock on by
+        #: itself after 5 s without commands: beyond that no count pairs any more)
+        self.settle_s = float(settle_s)
+        self._per_cycle = max(1, len(group.protocol.cycle_frames()[0]))  # torque-command frames per cycle
+        self._base: tuple[int, np.ndarray] | None = None  # (command frames, motion counts) at the power-on
+
+    def power_on(self, timeout_s: float, abort: Callable[[], str] | None = None) -> bool:
+        """Listen, sending nothing, until every wheel has sent motion feedback (the plant's power-on
+        announcement: it serves from then on, so every frame sent later is answered); then count from there.
+
+        False when ``timeout_s`` passed first, or ``abort`` returned a reason (it may also raise).
+        """
+        group = self.group
+        fb = group.feedback
+        before = fb.motion_count.copy()
+        end = time.monotonic() + timeout_s
+        while not bool((fb.motion_count > before).all()):
+            if abort is not None and abort():
+                return False
+            left = end - time.monotonic()
+            if left <= 0.0:
+                return False
+            group.poll(min(left, 0.05))
+        self._base = (group.command_frames, fb.motion_count.copy())
+        return True
+
+    def outstanding(self) -> int:
+        """Cycles commanded since :meth:`power_on` that the plant has not answered yet (0 when not counting)."""
+        if self._base is None:
+            return 0
+        frames, motion = self._base
+        cycles = (self.group.command_frames - frames) // self._per_cycle
+        return int(cycles - (self.group.feedback.motion_count - motion).min())
 
     def wait(self) -> None:
         self.group.collect(time.monotonic() + self.timeout_s)
+
+    def finish(self) -> None:
+        """Before the loop's first cycle: read the answers still in flight (see the class), at most ``settle_s``."""
+        deadline = time.monotonic() + self.settle_s
+        poll = self.group.poll
+        while self.outstanding() > 0:
+            left = deadline - time.monotonic()
+            if left <= 0.0:
+                return
+            poll(left)
 
 
 @dataclass

@@ -58,6 +58,9 @@ class MotorGroup:
         Latest measurements (preallocated; read ``feedback.angle``, ``feedback.speed``, …).
     tx, rx, rejected, dropped : int
         Frames sent, received, rejected by the decoder, and not sent (send failed).
+    command_frames : int
+        Torque-command frames sent since the group was made (the cycle's and any the bring-up sends itself;
+        never reset): a lockstep plant in another process counts the same frames to know when a cycle is complete.
     reject_counts : list of int
         Rejected frames per reason, indexed by ``-code`` (see :data:`drivers.protocol.REJECT_REASONS`).
 
@@ -105,6 +108,8 @@ class MotorGroup:
         # counters as floats: an int above 256 is a new object each time it changes
         self._tx = self._rx = self._rejected = self._dropped = 0.0
         self._reject_counts = [0.0] * len(REJECT_REASONS)
+        self._command_frames = 0.0  # (not reset by reset_counters)
+        self._scratch = [0.0] * n  # decode_command's output when send_reliably classifies a frame
         if kernel_filters is None:
             kernel_filters = bus_filters_in_kernel(bus)
         self.kernel_filters = bool(kernel_filters)
@@ -154,6 +159,10 @@ class MotorGroup:
         return int(self._rx + (self._core.rx if self._core is not None else 0.0))
 
     @property
+    def command_frames(self) -> int:
+        return int(self._command_frames)
+
+    @property
     def rejected(self) -> int:
         return int(self._rejected + (self._core.rejected if self._core is not None else 0.0))
 
@@ -187,7 +196,9 @@ class MotorGroup:
         """Command wheel torques [N·m]; returns the number of frames sent (failures counted as dropped)."""
         core = self._core
         if core is not None:
-            return core.send(tau_wheel, self._send, self._send_timeout, self.tx_timestamp)  # type: ignore[no-any-return]
+            sent: int = core.send(tau_wheel, self._send, self._send_timeout, self.tx_timestamp)
+            self._command_frames += sent
+            return sent
         tm = self._tau_motor
         inv = self._inv_torque_scale
         n = self._n
@@ -213,6 +224,7 @@ class MotorGroup:
             except can.CanError:
                 self._dropped += 1.0
         self._tx += sent
+        self._command_frames += sent
         return sent
 
     def handle(self, msg: can.Message) -> int:
@@ -351,6 +363,8 @@ class MotorGroup:
             try:
                 self.bus.send(msg, 0.01)
                 self._tx += 1.0
+                if self.protocol.decode_command(msg, self._scratch) > 0:  # e.g. a bring-up step's zero torque
+                    self._command_frames += 1.0
                 return True
             except can.CanError:
                 if self._clock() >= end:

@@ -117,6 +117,10 @@ class PlantSimulator:
         when the drivers' time moves on anyway). The drivers' clock (heartbeats, watchdog) advances every
         cycle; the robot's dynamics only from the first non-zero torque on, so the zero-torque cycles of the
         controller's start-up leave it standing at its initial state.
+
+        The drives announce their power-on with one motion feedback per wheel (and their heartbeats due at 0)
+        before the first cycle, unasked: the controller's side sends nothing before it has read them (a command
+        queued earlier would be answered after them, one answer more than it could count; hil/runner.py).
         """
         em = self.emulator
         bus = em.bus

@@ -34,7 +34,7 @@ from typing import Any
 import numpy as np
 import yaml
 
-from drivers.bringup import RealtimeWait, Wait
+from drivers.bringup import LockstepWait, RealtimeWait, Wait
 from drivers.bus import open_bus
 from firmware_py.config import Config, to_dict
 from firmware_py.loop import TELEMETRY_COLUMNS, LoopResult
@@ -215,6 +215,8 @@ def run_hil(cfg: Config, o: HILOptions) -> tuple[dict[str, Any], int]:
                       flush=True)
             try:
                 with monitor:
+                    if isinstance(wait, LockstepWait) and proc is not None:
+                        _await_lockstep_plant(wait, runtime, plant_process_died)
                     rr = runtime.run(duration, wait, abort=plant_process_died, prime=proc is not None and lockstep,
                                      presence_timeout_s=PLANT_START_TIMEOUT_S if proc is not None else None)
             finally:
@@ -238,6 +240,29 @@ def run_hil(cfg: Config, o: HILOptions) -> tuple[dict[str, Any], int]:
             write_trace(out / "trace.csv", TRACE_COLUMNS + EXTRA_COLUMNS + EST_COLUMNS, table)
     # 0: the run completed; 1: a safety stop (or SIGINT/SIGTERM/SIGHUP) ended it early, or the CAN log is incomplete
     return metrics, (0 if runtime.safety.stop_reason == "completed" and log_error is None else 1)
+
+
+def _await_lockstep_plant(wait: LockstepWait, runtime: Runtime, plant_process_died: Callable[[], str]) -> None:
+    """A lockstep plant in another process: nothing is sent before its power-on feedback has arrived.
+
+    The plant answers every cycle's worth of torque frames it receives, and announces itself once with a feedback
+    per wheel when it starts serving (hil/plant_sim.py, ``lockstep_serve``). A frame the bring-up sent while the
+    plant was still starting was lost (its socket not yet open) or answered after that announcement (queued
+    meanwhile): the two are indistinguishable here, and in the second case one answer too many stayed in flight
+    after the bring-up — the loop's cycle 1 then read the plant standing still instead of its answer to cycle 0
+    (a barrier stop at t = 0.001 s with the DJI drives, whose bring-up ends on their first feedback). Listening
+    first makes every later answer countable (:class:`drivers.bringup.LockstepWait`).
+    """
+    safety = runtime.safety
+
+    def abort() -> str:
+        if safety.stop_requested:
+            return safety.request_text or "stop requested"
+        return plant_process_died()
+
+    if not wait.power_on(PLANT_START_TIMEOUT_S, abort) and not safety.stop_requested:
+        raise HILSetupError(f"the plant process sent no power-on feedback within {PLANT_START_TIMEOUT_S:g} s "
+                            "(see plant.stderr in the output folder)")
 
 
 EST_COLUMNS = ("est_x", "est_y", "est_theta", "est_vx", "est_vy", "est_omega")
