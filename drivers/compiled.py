@@ -9,15 +9,21 @@ one that returns None (the default: a protocol plugin of its own) runs in Python
 
 from __future__ import annotations
 
+import importlib
 import os
 from types import ModuleType
 
-#: the compiled module, or None (not built, or OMR_PURE_PYTHON set)
-c: ModuleType | None
-if os.environ.get("OMR_PURE_PYTHON", "") not in ("", "0"):
-    c = None
-else:
+
+def load(name: str) -> ModuleType | None:
+    """The compiled extension module ``name``, or None: not built (no C compiler at install), or
+    ``OMR_PURE_PYTHON`` set (to anything but ``0``). The one place that rule is read (firmware_py/kernels.py too)."""
+    if os.environ.get("OMR_PURE_PYTHON", "") not in ("", "0"):
+        return None
     try:
-        from drivers import _codec as c
+        return importlib.import_module(name)
     except ImportError:
-        c = None
+        return None
+
+
+#: the compiled module, or None (not built, or OMR_PURE_PYTHON set)
+c: ModuleType | None = load("drivers._codec")

@@ -9,18 +9,12 @@ tests hold the kernels to it (``tests/test_kernels.py``). Set ``OMR_PURE_PYTHON=
 
 from __future__ import annotations
 
-import os
 from types import ModuleType
 
+from drivers.compiled import load
+
 #: the compiled module, or None (not built, or OMR_PURE_PYTHON set)
-c: ModuleType | None
-if os.environ.get("OMR_PURE_PYTHON", "") not in ("", "0"):
-    c = None
-else:
-    try:
-        from firmware_py import _kernels as c
-    except ImportError:
-        c = None
+c: ModuleType | None = load("firmware_py._kernels")
 
 
 def name() -> str:
