@@ -610,7 +610,7 @@ static PyObject *kf3_shared(PyObject *self, PyObject *const *args, Py_ssize_t na
  * ---------------------------------------------------------------------------------------------------------- */
 
 static PyObject *s_started, *s_use_speed, *s_wheels, *s_odometry, *s_t_prev, *s_kf3, *s_shared, *s_dt,
-    *s_dt_rtol, *s_updates, *s_r, *s_L, *s_x1_l, *s_x2_l, *s_phi_prev;
+    *s_dt_rtol, *s_updates, *s_r, *s_L, *s_x1_l, *s_x2_l, *s_phi_prev, *s_set_dt;
 static double CA1, SA1, CA2, SA2; /* cos, sin of the wheels' body angles alpha_1, alpha_2 (set_wheel_angles) */
 static int have_angles = 0;
 
@@ -619,7 +619,7 @@ static int intern_names2(void)
 #define I(var, text) if ((var = PyUnicode_InternFromString(text)) == NULL) return -1
     I(s_started, "_started"); I(s_use_speed, "use_speed"); I(s_wheels, "wheels"); I(s_odometry, "odometry");
     I(s_t_prev, "_t_prev"); I(s_kf3, "_kf3"); I(s_shared, "_shared"); I(s_dt, "_dt"); I(s_dt_rtol, "dt_rtol");
-    I(s_updates, "updates"); I(s_r, "r"); I(s_L, "L"); I(s_x1_l, "x1_l"); I(s_x2_l, "x2_l");
+    I(s_updates, "updates"); I(s_set_dt, "_set_dt"); I(s_r, "r"); I(s_L, "L"); I(s_x1_l, "x1_l"); I(s_x2_l, "x2_l");
     I(s_phi_prev, "_phi_prev");
 #undef I
     return 0;
@@ -731,9 +731,9 @@ static int Est3_init(Est3 *self, PyObject *args, PyObject *kwds)
     return 0;
 }
 
-/* update(est, t, wheel_angle, wheel_speed, tau, fresh) -> True: StateEstimator.update done; False: the case is
- * not the common one (not started, the wheels' covariances apart, some wheels fresh and some not, a new dt to
- * rebuild F, B, Q for): nothing was changed, the Python must run */
+/* update(est, t, wheel_angle, wheel_speed, tau, fresh) -> True: StateEstimator.update done (a new dt rebuilds
+ * F, B, Q by calling WheelStateEstimator._set_dt); False: the case is not the common one (not started, the wheels'
+ * covariances apart, some wheels fresh and some not): nothing was changed, the Python must run */
 static PyObject *est3(Est3 *self, PyObject *const *args, Py_ssize_t nargs)
 {
     if (nargs != 6) {
@@ -781,7 +781,7 @@ static PyObject *est3(Est3 *self, PyObject *const *args, Py_ssize_t nargs)
     if (get_d(est, s_t_prev, &t_prev) || get_d(w, s_dt, &dt_now) || get_d(w, s_dt_rtol, &rtol)) goto done;
     double dt = t - t_prev;
     int predict = dt > 0.0;
-    if (predict && fabs(dt - dt_now) > rtol * dt_now) { result = Py_False; goto done; } /* F, B, Q to rebuild */
+    int rebuild = predict && fabs(dt - dt_now) > rtol * dt_now; /* F, B, Q for the new dt (after the count) */
     if (!(PyList_CheckExact(tau) || PyTuple_CheckExact(tau)) || PySequence_Fast_GET_SIZE(tau) != 3) {
         result = Py_False; /* (the Python reads any sequence) */
         goto done;
@@ -790,6 +790,14 @@ static PyObject *est3(Est3 *self, PyObject *const *args, Py_ssize_t nargs)
     if (PyErr_Occurred()) goto done;
     /* WheelStateEstimator.update: count, then the shared update */
     if (get_d(w, s_updates, &updates) || set_d(w, s_updates, updates + 1.0)) goto done;
+    if (rebuild) { /* WheelStateEstimator._set_dt itself: a rare step, its arithmetic stays the Python's */
+        PyObject *dtf = PyFloat_FromDouble(dt);
+        if (dtf == NULL) goto done;
+        PyObject *r = PyObject_CallMethodOneArg(w, s_set_dt, dtf);
+        Py_DECREF(dtf);
+        if (r == NULL) goto done;
+        Py_DECREF(r);
+    }
     if (kf3_shared_impl(w, predict, all_fresh, wa, ws, u0, u1, u2) < 0) goto done;
     if (set_d(est, s_t_prev, t) < 0) goto done;
     /* the odometry from the measured angles and the filtered speeds */

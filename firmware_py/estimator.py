@@ -892,7 +892,8 @@ class StateEstimator:
         self._meas = getattr(w, "angle_meas_l", w.angle_meas)
         self._omega = getattr(w, "omega_l", w.omega)
         #: the whole update in the compiled kernel in the common case (the wheels' covariance shared, every wheel
-        #: fresh or none, no new dt): :meth:`update`'s calls below in C, the same bits; the wheels' ``compiled``
+        #: fresh or none; a new dt calls the wheels' _set_dt): :meth:`update`'s calls below in C, the same bits; the
+        #: wheels' ``compiled``
         #: decides (tests/test_kernels.py)
         self._est3 = (kernels.c.Est3(self.x1, self.x2).update
                       if kernels.c is not None and getattr(w, "_kf3", None) is not None else None)

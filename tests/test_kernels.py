@@ -292,18 +292,21 @@ def test_the_compiled_estimator_update_is_the_python_bit_for_bit(mode: str) -> N
     fast = StateEstimator(PAPER, WheelStateEstimator(PAPER, **opts), use_speed=use_speed)
     ref = StateEstimator(PAPER, WheelStateEstimator(PAPER, compiled=False, **opts), use_speed=use_speed)
     assert fast._est3 is not None and ref._est3 is None
-    in_c = [0]
+    in_c, rebuilt_in_c = [0], [0]
     est3 = fast._est3
 
     def counting(*args: object) -> bool:
+        r0 = fast.wheels.rebuilds
         done = est3(*args)
         in_c[0] += bool(done)
+        rebuilt_in_c[0] += bool(done) and fast.wheels.rebuilds > r0
         return done
 
     fast._est3 = counting
     frames = frame_sequence(9, 4000, fast.wheels.angle_period)
     rng = random.Random(2)
-    runs = [(1e-3 * (1 + rng.uniform(-0.01, 0.01)), None) for _ in range(1500)]  # every wheel fresh: the C path
+    # every wheel fresh: the C path; a wall-clock dt, ±5 % (beyond dt_rtol: F, B, Q rebuilt from C)
+    runs = [(1e-3 * (1 + rng.uniform(-0.05, 0.05)), None) for _ in range(1500)]
     for est in (fast, ref):
         est.reset([0.3, -0.2, 0.1], [0.05, 0.0, 0.02])
     t = 0.0
@@ -322,6 +325,7 @@ def test_the_compiled_estimator_update_is_the_python_bit_for_bit(mode: str) -> N
         calls += 1
     assert fast.wheels.updates == ref.wheels.updates == calls - 1
     assert in_c[0] > 1000 and calls - in_c[0] > 500  # both paths ran: C in the common case, the Python otherwise
+    assert rebuilt_in_c[0] > 100, rebuilt_in_c  # a new dt no longer leaves the C path
     assert abs(fast.x1_l[0] - 0.3) > 1e-3  # the pose moved
 
 
