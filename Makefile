@@ -32,6 +32,7 @@ lint: $(STAMP)
 
 bench: $(STAMP)
 	$(BIN)/python tools/bench_step.py
+	$(BIN)/python tools/bench_codec.py
 	$(BIN)/python tools/bench_sim.py
 
 # the real-time budget, before (e53f85d) and after, with the machine's floor, and the realtime outcomes (≈ 16 min)
