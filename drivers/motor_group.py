@@ -115,11 +115,12 @@ class MotorGroup:
         self.kernel_filters = bool(kernel_filters)
         if self.kernel_filters:
             bus.set_filters(protocol.can_filters())
-        codec = protocol.compiled_codec() if compiled.c is not None and not pure_python else None
+        cc = None if pure_python else compiled.c
+        codec = protocol.compiled_codec() if cc is not None else None
         #: the compiled cycle (drivers/_codec.c), or None; it counts the frames of the cycle, the group the others
-        self._core = (compiled.c.GroupCore(codec, self.feedback, self._speed_scale, self._torque_scale,
-                                           self._seen_count, clock, self._reject_counts, can.CanError)
-                      if codec is not None and compiled.c is not None else None)
+        self._core = (cc.GroupCore(codec, self.feedback, self._speed_scale, self._torque_scale, self._seen_count,
+                                   clock, self._reject_counts, can.CanError)
+                      if cc is not None and codec is not None else None)
         self._on_reject: Callable[[can.Message, int], None] | None = None
 
     # ---- context manager: always stop ------------------------------------------------------------

@@ -125,9 +125,8 @@ def _assert_same(py: MotorGroup, cc: MotorGroup, where: str) -> None:
 
 
 def _msg(arb: int, data: bytes, t: float, **kw: Any) -> can.Message:
-    m = can.Message(arbitration_id=arb, is_extended_id=kw.pop("is_extended_id", False), data=data, timestamp=t,
-                    check=False, **kw)
-    return m
+    return can.Message(arbitration_id=arb, is_extended_id=kw.pop("is_extended_id", False), data=data, timestamp=t,
+                       check=False, **kw)
 
 
 def _dji_frames(rng: random.Random, n: int) -> list[can.Message]:
@@ -241,7 +240,8 @@ def test_collect_reads_as_the_python(protocol: str) -> None:
         results.append(a)
         _assert_same(py, cc, f"cycle ending at frame {k}")
         assert len(py.bus.queue) == len(cc.bus.queue)  # type: ignore[attr-defined]
-    assert True in results and False in results
+    complete = sum(results)  # cycles in which every wheel got fresh feedback
+    assert 0 < complete < len(results), (complete, len(results))  # the sequence reached both outcomes
 
 
 def _torques(rng: random.Random, q: float) -> list[float]:

@@ -78,10 +78,9 @@ def measure(protocol: str, pure: bool, calls: int) -> dict[str, float]:
             while bus.recv(0.0) is not None:
                 pass
 
-        out = {"handle": per_call_us(lambda: g.handle(fb[0]), calls),
-               "collect": per_call_us(collect, calls) - per_call_us(send3_read, calls),
-               "send_torques": per_call_us(send, calls) - per_call_us(drain, calls)}
-        return out
+        return {"handle": per_call_us(lambda: g.handle(fb[0]), calls),
+                "collect": per_call_us(collect, calls) - per_call_us(send3_read, calls),
+                "send_torques": per_call_us(send, calls) - per_call_us(drain, calls)}
     finally:
         bus.shutdown()
         drives.shutdown()
